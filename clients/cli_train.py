@@ -50,7 +50,8 @@ def train(
     no_yaw: bool = typer.Option(False, "--no-yaw", help="Augmentation: no random yaw."),
     option: list[str] = typer.Option([], help="Architecture option KEY=VALUE, e.g. dim=128 (repeatable)."),
     preprocess: list[str] = typer.Option([], help="Preprocessing option KEY=VALUE, e.g. points=512 (repeatable)."),
-    init: Path = typer.Option(None, help="Start from this checkpoint instead of random weights."),
+    init: Path = typer.Option(None, help="Start from this checkpoint instead of random weights (with its "
+                              "architecture and preprocessing: --option and --preprocess are refused)."),
     cache: Path = typer.Option(None, help="Folder of prepared clouds, shared between runs (default: OUT/cache)."),
     device: str = typer.Option("cpu", help="cpu or cuda (cuda:N)."),
     threads: int = typer.Option(None, help="torch CPU threads (default: torch's)."),

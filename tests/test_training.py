@@ -190,7 +190,9 @@ def test_cli_train_and_bad_options(world, tmp_path):
     assert get_encoder("logpr", checkpoint=tmp_path / "ckpt").dim == 16
     for extra, message in ((["--loss", "contrastive"], "loss"), (["--negative-radius", "1"], "below the positive"),
                            (["--coarse-negative-radius", "10"], "below the coarse-positive radius 25"),
-                           (["--option", "clusters=2"], "unknown logpr option")):
+                           (["--option", "clusters=2"], "unknown logpr option"),
+                           (["--init", str(tmp_path / "ckpt"), "--preprocess", "points=64"],
+                            "cannot change a trained logpr checkpoint")):
         bad = runner.invoke(app, common[:-6] + ["--out", str(tmp_path / "bad")] + extra)
         assert bad.exit_code == 2 and message in bad.output, bad.output
     missing = runner.invoke(app, ["train", "--encoder", "bspr", "--sequences", str(tmp_path / "nowhere"),

@@ -234,8 +234,9 @@ def _plot(history: list[dict], path: Path) -> None:
 
 
 def _encoder(config: TrainConfig) -> LearnedEncoder:
-    if config.init is not None:
-        return get_encoder(config.encoder, checkpoint=config.init, device=config.device)
+    if config.init is not None:  # the checkpoint's own architecture and preprocessing: options are refused
+        return get_encoder(config.encoder, checkpoint=config.init, device=config.device,
+                           **({"preprocess": config.preprocess} if config.preprocess else {}), **config.network)
     return get_encoder(config.encoder, weights="random", device=config.device, preprocess=config.preprocess,
                        **config.network)
 
