@@ -11,8 +11,10 @@ Per world and encoder:
 - `kitti-logg3d`: the sessions driven one after the other (an hour apart) as one sequence; top-1 only
   (num_recall=1): recall@1, max-F1, and recall@1 of the revisit queries of each kind (same direction,
   opposite, lateral offset) as `lidarplace.scans.synthetic.classify_revisits` labels them;
-- `pnv`: every ordered pair of sessions: recall@1 and recall@1% averaged over the pairs, and recall@1 per
-  kind (the kind of each query frame relative to the database session).
+- `pnv`: every ordered pair of sessions: recall@1 and recall@1% averaged over the pairs, recall@1 per
+  kind (the kind of each query frame relative to the database session), and recall@1 by the query's
+  distance to the nearest database frame (DISTANCE_BANDS: a query beyond 4 m is no revisit of any kind,
+  for instance one past the end of the database's drive, yet pnv counts it when a frame lies within 25 m).
 An encoder that re-ranks ranks as a database query does: its RERANK_CANDIDATES cosine candidates re-ranked by
 its own distance (`scancontext`: the column-shift distance, as its reference; `bspr`: its match maps);
 `ringkey` is ScanContext's ring key alone by cosine, and `logpr` ranks by cosine. An encoder is NAME
@@ -29,6 +31,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.protocols import get_protocol
@@ -45,6 +48,7 @@ LOOP_CLOSURE = get_protocol("kitti-logg3d", {"num_recall": 1})
 PLACES = get_protocol("pnv")
 BREAK = 3600.0
 SHOWN_KINDS = ("same", "opposite", "lateral")
+DISTANCE_BANDS = (4.0, 10.0)  # metres: bands 0-4, 4-10 and 10-25 (pnv's positive radius)
 
 
 class Ranker:
@@ -78,6 +82,18 @@ def kind_recall(result: dict, labels: np.ndarray) -> dict:
     return out
 
 
+def distance_band_hits(result: dict, db_poses: np.ndarray, query_poses: np.ndarray) -> list[tuple[int, int]]:
+    """(hits, scored queries) in each band of distance from the query to the nearest database frame."""
+    queries = result["queries"]
+    scored = queries["has_positive"]
+    dims = PLACES.position_dims
+    nearest, _ = cKDTree(db_poses[:, :dims, 3]).query(query_poses[queries["query_id"], :dims, 3])
+    band = np.digitize(nearest, DISTANCE_BANDS)
+    hit = queries["true_distance"] <= PLACES.positive_radius
+    return [(int((hit & scored & (band == b)).sum()), int((scored & (band == b)).sum()))
+            for b in range(len(DISTANCE_BANDS) + 1)]
+
+
 def one_after_the_other(sequences) -> list[np.ndarray]:
     """Each session's times when they are driven one after the other, BREAK seconds apart."""
     times, offset = [], 0.0
@@ -101,6 +117,7 @@ def score_world(ranker: Ranker, sequences) -> dict:
     places = evaluate_session_pairs(sessions, PLACES, search_for=(
         lambda db, query: ranker.search(by_name[query.name], by_name[db.name])) if ranker.reranks else None)
     pooled = {name: [0.0, 0] for name in SHOWN_KINDS}
+    bands = np.zeros((len(DISTANCE_BANDS) + 1, 2), dtype=np.int64)
     sequence_of = {s.name: s for s in sequences}
     for pair in places["pairs"]:
         db, query = sequence_of[pair["database"]], sequence_of[pair["query"]]
@@ -109,30 +126,34 @@ def score_world(ranker: Ranker, sequences) -> dict:
             if count:
                 pooled[name][0] += recall * count
                 pooled[name][1] += count
+        bands += np.array(distance_band_hits(pair, db.poses, query.poses))
     return {"kitti_revisits": loop["num_with_positive"], "kitti_recall_at_1": loop["recall_at_1"],
             "kitti_max_f1": loop["max_f1"], "kitti_kinds": kind_recall(loop, loop_labels),
             "pnv_recall_at_1": places["recall_at_1"], "pnv_recall_at_1_percent": places["recall_at_1_percent"],
-            "pnv_kinds": {name: (total / count if count else None, count) for name, (total, count) in pooled.items()}}
+            "pnv_kinds": {name: (total / count if count else None, count) for name, (total, count) in pooled.items()},
+            "pnv_bands": [(hits / count if count else None, int(count)) for hits, count in bands.tolist()]}
 
 
 def percent(value) -> str:
     return "-" if value is None else f"{100 * value:.1f}"
 
 
-def kinds_cell(kinds: dict) -> str:
-    return " / ".join(f"{percent(recall)} ({count})" for recall, count in kinds.values())
+def counted_cell(recalls) -> str:
+    return " / ".join(f"{percent(recall)} ({count})" for recall, count in recalls)
 
 
 HEADER = ["| world | encoder | kitti-logg3d revisits | recall@1 % | max-F1 | recall@1 % same / opposite / lateral "
-          "(queries) | pnv recall@1 % | pnv recall@1% % | pnv recall@1 % same / opposite / lateral (queries) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "(queries) | pnv recall@1 % | pnv recall@1% % | pnv recall@1 % same / opposite / lateral (queries) "
+          "| pnv recall@1 % at 0-4 / 4-10 / 10-25 m from the nearest database frame (queries) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
 
 
 def row(world: str, spec: str, r: dict) -> str:
     max_f1 = "-" if r["kitti_max_f1"] is None else f"{r['kitti_max_f1']:.3f}"
     return (f"| {world} | {spec} | {r['kitti_revisits']} | {percent(r['kitti_recall_at_1'])} | {max_f1} | "
-            f"{kinds_cell(r['kitti_kinds'])} | {percent(r['pnv_recall_at_1'])} | "
-            f"{percent(r['pnv_recall_at_1_percent'])} | {kinds_cell(r['pnv_kinds'])} |")
+            f"{counted_cell(r['kitti_kinds'].values())} | {percent(r['pnv_recall_at_1'])} | "
+            f"{percent(r['pnv_recall_at_1_percent'])} | {counted_cell(r['pnv_kinds'].values())} | "
+            f"{counted_cell(r['pnv_bands'])} |")
 
 
 def sessions_of(world: Path) -> list:
