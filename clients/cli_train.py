@@ -12,9 +12,12 @@ from lidarplace.clients.errors import INPUT_ERRORS
 from lidarplace.clients.options import encoder_options
 from lidarplace.evaluation.protocols import ProtocolError
 from lidarplace.models.encoder import EncoderError
+from lidarplace.models.training.augment import Augmentation
+from lidarplace.models.training.config import TrainConfig
 from lidarplace.scans.sequence import SequenceError
 
 TRAIN_ERRORS = (EncoderError, ProtocolError, SequenceError, *INPUT_ERRORS)
+TRAINER = {name: field.default for name, field in TrainConfig.model_fields.items()}  # the options' defaults
 
 
 def train(
@@ -23,46 +26,58 @@ def train(
     out: Path = typer.Option(..., help="Checkpoint folder: last epoch here, best validation recall@1 in OUT/best."),
     validation: list[Path] = typer.Option([], help="Validation sequence or simulate output (repeatable; default: "
                                                    "the training frames)."),
-    epochs: int = typer.Option(10, help="Epochs in all (a resumed run continues up to this number)."),
-    steps_per_epoch: int = typer.Option(50, help="Batches per epoch."),
-    batch_size: int = typer.Option(16, help="Frames per batch (half anchors, half their positives)."),
-    learning_rate: float = typer.Option(1e-3, help="AdamW learning rate."),
-    average_decay: float = typer.Option(0.99, help="Above 0: validate and save an exponential moving average "
-                                        "of the weights with this decay per step (0.99: about the last 100 steps)."),
-    loss: str = typer.Option("triplet", help="triplet (batch-hard; default, it trained better) or multi-similarity."),
-    margin: float = typer.Option(0.2, help="Triplet margin."),
-    branch_weight: float = typer.Option(0.0, help="Weight of the loss on each branch's own descriptor."),
-    match_weight: float = typer.Option(1.0, help="Weight of the triplet loss on bspr's match maps (re-ranking)."),
-    positive_radius: float = typer.Option(3.0, help="Positives: same world, closer than this (m)."),
-    negative_radius: float = typer.Option(20.0, help="Negatives: farther than this (m), or another world."),
-    coarse_weight: float = typer.Option(1.0, help="Weight of the same losses again with the coarse radii, so "
-                                        "that places a few tens of metres apart stay closer than farther ones."),
-    coarse_positive_radius: float = typer.Option(25.0, help="Coarse positives: same world, closer than this (m)."),
-    coarse_negative_radius: float = typer.Option(50.0, help="Coarse negatives: farther than this (m)."),
-    nearby_negatives: bool = typer.Option(True, help="Pair half the anchors with frames one to two negative "
-                                          "radii away, so that batches hold close negatives."),
-    one_world_batches: bool = typer.Option(True, help="Draw each batch's anchors from one world, so that its "
-                                           "negatives are other places of that world."),
-    validation_protocol: str = typer.Option("pnv", help="Across-sessions protocol of the validation recall@1."),
-    translation: float = typer.Option(1.0, help="Augmentation: uniform x, y shift up to this (m)."),
-    dropout: float = typer.Option(0.1, help="Augmentation: drop up to this fraction of points."),
-    flip: float = typer.Option(0.25, help="Augmentation: probability of each mirror flip."),
+    epochs: int = typer.Option(TRAINER["epochs"], help="Epochs in all (a resumed run continues up to this number)."),
+    steps_per_epoch: int = typer.Option(TRAINER["steps_per_epoch"], help="Batches per epoch."),
+    batch_size: int = typer.Option(TRAINER["batch_size"],
+                                   help="Frames per batch (half anchors, half their positives)."),
+    learning_rate: float = typer.Option(TRAINER["learning_rate"], help="AdamW learning rate."),
+    average_decay: float = typer.Option(TRAINER["average_decay"],
+                                        help="Above 0: validate and save an exponential moving average of the weights "
+                                             "with this decay per step (0.99: about the last 100 steps)."),
+    loss: str = typer.Option(TRAINER["loss"],
+                             help="triplet (batch-hard; default, it trained better) or multi-similarity."),
+    margin: float = typer.Option(TRAINER["margin"], help="Triplet margin."),
+    branch_weight: float = typer.Option(TRAINER["branch_weight"],
+                                        help="Weight of the loss on each branch's own descriptor."),
+    match_weight: float = typer.Option(TRAINER["match_weight"],
+                                       help="Weight of the triplet loss on bspr's match maps (re-ranking)."),
+    positive_radius: float = typer.Option(TRAINER["positive_radius"],
+                                          help="Positives: same world, closer than this (m)."),
+    negative_radius: float = typer.Option(TRAINER["negative_radius"],
+                                          help="Negatives: farther than this (m), or another world."),
+    coarse_weight: float = typer.Option(TRAINER["coarse_weight"],
+                                        help="Weight of the same losses again with the coarse radii, so that places a "
+                                             "few tens of metres apart stay closer than farther ones."),
+    coarse_positive_radius: float = typer.Option(TRAINER["coarse_positive_radius"],
+                                                 help="Coarse positives: same world, closer than this (m)."),
+    coarse_negative_radius: float = typer.Option(TRAINER["coarse_negative_radius"],
+                                                 help="Coarse negatives: farther than this (m)."),
+    nearby_negatives: bool = typer.Option(TRAINER["nearby_negatives"],
+                                          help="Pair half the anchors with frames one to two negative radii away, so "
+                                               "that batches hold close negatives."),
+    one_world_batches: bool = typer.Option(TRAINER["one_world_batches"],
+                                           help="Draw each batch's anchors from one world, so that its negatives are "
+                                                "other places of that world."),
+    validation_protocol: str = typer.Option(TRAINER["validation_protocol"],
+                                            help="Across-sessions protocol of the validation recall@1."),
+    translation: float = typer.Option(Augmentation.translation,
+                                      help="Augmentation: uniform x, y shift up to this (m)."),
+    dropout: float = typer.Option(Augmentation.dropout, help="Augmentation: drop up to this fraction of points."),
+    flip: float = typer.Option(Augmentation.flip, help="Augmentation: probability of each mirror flip."),
     no_yaw: bool = typer.Option(False, "--no-yaw", help="Augmentation: no random yaw."),
     option: list[str] = typer.Option([], help="Architecture option KEY=VALUE, e.g. dim=128 (repeatable)."),
     preprocess: list[str] = typer.Option([], help="Preprocessing option KEY=VALUE, e.g. points=512 (repeatable)."),
     init: Path = typer.Option(None, help="Start from this checkpoint instead of random weights (with its "
                               "architecture and preprocessing: --option and --preprocess are refused)."),
     cache: Path = typer.Option(None, help="Folder of prepared clouds, shared between runs (default: OUT/cache)."),
-    device: str = typer.Option("cpu", help="cpu or cuda (cuda:N)."),
+    device: str = typer.Option(TRAINER["device"], help="cpu or cuda (cuda:N)."),
     threads: int = typer.Option(None, help="torch CPU threads (default: torch's)."),
-    seed: int = typer.Option(0, help="Seed of the batch draws and augmentation."),
-    resume: bool = typer.Option(True, help="Continue from OUT/train_state.pt when it exists."),
+    seed: int = typer.Option(TRAINER["seed"], help="Seed of the batch draws and augmentation."),
+    resume: bool = typer.Option(TRAINER["resume"], help="Continue from OUT/train_state.pt when it exists."),
 ) -> None:
     """Train with metric learning on pose-derived positives and negatives; prints the history as JSON."""
     import torch  # loaded here, not at import, so that `lidarplace --help` stays quick
 
-    from lidarplace.models.training.augment import Augmentation
-    from lidarplace.models.training.loop import TrainConfig
     from lidarplace.models.training.loop import train as run_training
 
     try:
