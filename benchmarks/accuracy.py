@@ -82,16 +82,16 @@ def kind_recall(result: dict, labels: np.ndarray) -> dict:
     return out
 
 
-def distance_band_hits(result: dict, db_poses: np.ndarray, query_poses: np.ndarray) -> list[tuple[int, int]]:
-    """(hits, scored queries) in each band of distance from the query to the nearest database frame."""
+def distance_band_hits(result: dict, db_poses: np.ndarray, query_poses: np.ndarray) -> np.ndarray:
+    """(hits, scored queries) per band of distance from the query to the nearest database frame: (bands, 2)."""
     queries = result["queries"]
     scored = queries["has_positive"]
     dims = PLACES.position_dims
     nearest, _ = cKDTree(db_poses[:, :dims, 3]).query(query_poses[queries["query_id"], :dims, 3])
     band = np.digitize(nearest, DISTANCE_BANDS)
     hit = queries["true_distance"] <= PLACES.positive_radius
-    return [(int((hit & scored & (band == b)).sum()), int((scored & (band == b)).sum()))
-            for b in range(len(DISTANCE_BANDS) + 1)]
+    return np.array([((hit & scored & (band == b)).sum(), (scored & (band == b)).sum())
+                     for b in range(len(DISTANCE_BANDS) + 1)])
 
 
 def one_after_the_other(sequences) -> list[np.ndarray]:
@@ -126,12 +126,12 @@ def score_world(ranker: Ranker, sequences) -> dict:
             if count:
                 pooled[name][0] += recall * count
                 pooled[name][1] += count
-        bands += np.array(distance_band_hits(pair, db.poses, query.poses))
+        bands += distance_band_hits(pair, db.poses, query.poses)
     return {"kitti_revisits": loop["num_with_positive"], "kitti_recall_at_1": loop["recall_at_1"],
             "kitti_max_f1": loop["max_f1"], "kitti_kinds": kind_recall(loop, loop_labels),
             "pnv_recall_at_1": places["recall_at_1"], "pnv_recall_at_1_percent": places["recall_at_1_percent"],
             "pnv_kinds": {name: (total / count if count else None, count) for name, (total, count) in pooled.items()},
-            "pnv_bands": [(hits / count if count else None, int(count)) for hits, count in bands.tolist()]}
+            "pnv_bands": [(hits / count if count else None, count) for hits, count in bands.tolist()]}
 
 
 def percent(value) -> str:
