@@ -2,7 +2,10 @@
 
 - LiDAR: `points` sampled from the prepared cloud; PointNet point features and sparse-voxel features
   (a MinkLoc3D-like sparse U-Net over the points' voxels, handed back to the points) of equal width, added;
-  a self-attention transformer over the points; GeM pooling; a linear projection to `dim`.
+  a self-attention transformer over the points; GeM pooling; batch norm; a linear projection to `dim`.
+  The batch norm takes out the large component that GeM over positive features shares between all scans
+  (cosine 0.998-1.000 between frames of one session for the untrained network); without it, batch-hard
+  triplet training collapsed every descriptor onto one vector (docs/encoders.md).
 - Camera (optional, `camera=True`): a small ResNet18-like network (stem and four residual stages, one
   basic block each) with GeM on the RGB image, fused with the LiDAR features by hierarchical
   cross-attention: the LiDAR descriptor attends to the image's feature-map tokens, the image descriptor
@@ -72,6 +75,7 @@ class LoGPRNet(nn.Module):
         self.unet = SparseUNet(voxel_width, voxel_width, width)
         self.transformer = nn.ModuleList([AttentionBlock(width, heads) for _ in range(layers)])
         self.gem = GeM()
+        self.pooled_norm = nn.BatchNorm1d(width)
         self.lidar_head = nn.Linear(width, dim)
         self.camera = camera
         if camera:
@@ -95,7 +99,7 @@ class LoGPRNet(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
         tokens = self.lidar_tokens(batch["points"])
-        pooled = self.gem(F.relu(tokens))
+        pooled = self.pooled_norm(self.gem(F.relu(tokens)))
         lidar = F.normalize(self.lidar_head(pooled), dim=1)
         if "image" not in batch:
             return {"descriptor": lidar, "branches": []}
@@ -112,7 +116,7 @@ class LoGPRNet(nn.Module):
 
 class LoGPR(LearnedEncoder):
     name = "logpr"
-    version = "1"
+    version = "2"
     network_defaults = LOGPR_DEFAULTS
     preprocess_defaults = {**PREPROCESS_DEFAULTS, "points": 1024}
 
