@@ -91,7 +91,7 @@ class LearnedEncoder(Encoder):
             torch.manual_seed(self.preprocess["seed"])
             self.network = self.build_network(config["network"])
         if loaded is not None:
-            self.network.load_state_dict(loaded.state_dict())
+            self.load_weights(loaded.state_dict(), checkpoint or BUNDLED / self.name)
         self.device = torch.device(device)
         self.network.to(self.device).eval()
 
@@ -108,6 +108,16 @@ class LearnedEncoder(Encoder):
             return load_checkpoint(BUNDLED / self.name, self.name)
         raise EncoderError(f"encoder {self.name!r} has no bundled weights in this installation; pass "
                            f"checkpoint=FOLDER (from `lidarplace train`) or weights='random' for an untrained model")
+
+    def load_weights(self, state: dict[str, torch.Tensor], source: str | Path) -> None:
+        """Load trained weights into the network, or say that they were written for another version of it."""
+        try:
+            self.network.load_state_dict(state)
+        except RuntimeError as error:
+            detail = " ".join(line.strip() for line in str(error).splitlines()[1:])
+            raise EncoderError(f"{source}: its weights do not fit the network of {self.name} version {self.version} "
+                               f"({detail}); they were written by another version or for another config: "
+                               "train them again") from None
 
     @classmethod
     @abstractmethod

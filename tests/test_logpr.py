@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import EncoderError, get_encoder
 from lidarplace.scans.io import read_scan
 
@@ -47,3 +48,13 @@ def test_default_size_and_bad_options(scans):
     assert encoder.dim == 256 and encoder.preprocess["points"] == 1024
     with pytest.raises(EncoderError, match="unknown logpr option"):
         get_encoder("logpr", weights="random", clusters=3)
+
+
+def test_weights_of_another_version_are_refused(tmp_path):
+    """A checkpoint of version 1 (no norm on the pooled features) must fail with a clear error."""
+    encoder = get_encoder("logpr", weights="random", **TINY)
+    state = {key: value for key, value in encoder.network.state_dict().items() if not key.startswith("pooled_norm")}
+    save_checkpoint(tmp_path / "v1", "logpr", {"preprocess": encoder.preprocess,
+                                               "network": encoder.config["network"]}, state)
+    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 2 \(Missing key.*pooled_norm"):
+        get_encoder("logpr", checkpoint=tmp_path / "v1")

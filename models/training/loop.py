@@ -226,8 +226,8 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
     start_epoch = 1
     if config.resume and state_path.is_file():
         state = torch.load(state_path, map_location=encoder.device, weights_only=False)
-        encoder.network.load_state_dict(state["network"] if "network" in state
-                                        else load_checkpoint(out, config.encoder).state_dict())
+        live = state["network"] if "network" in state else load_checkpoint(out, config.encoder).state_dict()
+        encoder.load_weights(live, state_path)
         if average is not None:
             average.load_state_dict(state["average"])
         optimizer.load_state_dict(state["optimizer"])
