@@ -1,11 +1,14 @@
 """`logpr`: a LiDAR(-camera) descriptor after LoG-PR.
 
-- LiDAR: `points` sampled from the prepared cloud; PointNet point features and sparse-voxel features
-  (a MinkLoc3D-like sparse U-Net over the points' voxels, handed back to the points) of equal width, added;
-  a self-attention transformer over the points; GeM pooling; batch norm; a linear projection to `dim`.
-  The batch norm takes out the large component that GeM over positive features shares between all scans
-  (cosine 0.998-1.000 between frames of one session for the untrained network); without it, batch-hard
-  triplet training collapsed every descriptor onto one vector (docs/encoders.md).
+- LiDAR: `points` sampled from the prepared cloud; PointNet point features and sparse-voxel features (a
+  MinkLoc3D-like sparse U-Net over the points' voxels, handed back to the points) of equal width, added; a
+  self-attention transformer over the points; GeM pooling; batch norm; a linear projection to `dim`.
+  - The PointNet sees sines and cosines of the coordinates at wavelengths of 1 to 128 m (version 3). On raw
+    xyz, the LayerNorm after its first linear map keeps little but the point's direction: untrained, the
+    features of points at r and 1.5 r in one direction had a cosine of 0.98-0.997.
+  - The batch norm (version 2) takes out the large component that GeM over positive features shares
+    between all scans (cosine 0.998-1.000 between frames of one session, untrained); without it,
+    batch-hard triplet training collapsed every descriptor onto one vector (docs/encoders.md).
 - Camera (optional, `camera=True`): a small ResNet18-like network (stem and four residual stages, one
   basic block each) with GeM on the RGB image, fused with the LiDAR features by hierarchical
   cross-attention: the LiDAR descriptor attends to the image's feature-map tokens, the image descriptor
@@ -65,12 +68,21 @@ class ImageBranch(nn.Module):
         return self.stages(self.stem(image)).flatten(2).transpose(1, 2)
 
 
+WAVELENGTHS = 2.0 ** np.arange(8)  # metres
+
+
+def fourier_features(points: torch.Tensor) -> torch.Tensor:
+    """(..., 3) coordinates to (..., 6 * len(WAVELENGTHS)) sines and cosines, which keep range as well as direction."""
+    phases = points[..., None] * torch.as_tensor(2 * np.pi / WAVELENGTHS, dtype=points.dtype, device=points.device)
+    return torch.cat([phases.sin(), phases.cos()], -1).flatten(-2)
+
+
 class LoGPRNet(nn.Module):
     def __init__(self, dim: int, width: int, layers: int, heads: int, conv_voxel: float, voxel_width: int, camera: bool,
                  image_size: list[int], image_width: int):
         super().__init__()
         self.conv_voxel = conv_voxel
-        self.pointnet = mlp(3, width // 2, width)
+        self.pointnet = mlp(6 * len(WAVELENGTHS), width // 2, width)
         self.voxel_embed = mlp(3, voxel_width)
         self.unet = SparseUNet(voxel_width, voxel_width, width)
         self.transformer = nn.ModuleList([AttentionBlock(width, heads) for _ in range(layers)])
@@ -92,7 +104,7 @@ class LoGPRNet(nn.Module):
         mapping = PointVoxelMap(points, self.conv_voxel)
         offsets = points / self.conv_voxel - torch.floor(points / self.conv_voxel) - 0.5
         voxels = self.unet(mapping.to_voxels(self.voxel_embed(offsets)))
-        tokens = self.pointnet(points / 10.0) + mapping.to_points(voxels)
+        tokens = self.pointnet(fourier_features(points)) + mapping.to_points(voxels)
         for block in self.transformer:
             tokens = block(tokens)
         return tokens
@@ -116,7 +128,7 @@ class LoGPRNet(nn.Module):
 
 class LoGPR(LearnedEncoder):
     name = "logpr"
-    version = "2"
+    version = "3"
     network_defaults = LOGPR_DEFAULTS
     preprocess_defaults = {**PREPROCESS_DEFAULTS, "points": 1024}
 

@@ -1,8 +1,10 @@
 import numpy as np
 import pytest
+import torch
 
 from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import EncoderError, get_encoder
+from lidarplace.models.logpr import fourier_features
 from lidarplace.scans.io import read_scan
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -56,5 +58,15 @@ def test_weights_of_another_version_are_refused(tmp_path):
     state = {key: value for key, value in encoder.network.state_dict().items() if not key.startswith("pooled_norm")}
     save_checkpoint(tmp_path / "v1", "logpr", {"preprocess": encoder.preprocess,
                                                "network": encoder.config["network"]}, state)
-    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 2 \(Missing key.*pooled_norm"):
+    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 3 \(Missing key.*pooled_norm"):
         get_encoder("logpr", checkpoint=tmp_path / "v1")
+
+
+def test_point_features_see_range_as_well_as_direction():
+    """A LayerNorm after a linear map of raw xyz keeps only a point's direction (version 2's point branch)."""
+    torch.manual_seed(0)
+    network = get_encoder("logpr", weights="random").network
+    directions = torch.nn.functional.normalize(torch.randn(500, 3) * torch.tensor([1.0, 1.0, 0.1]), dim=1)
+    features = [network.pointnet(fourier_features(directions * radius)) for radius in (20.0, 30.0)]
+    same_direction = torch.nn.functional.cosine_similarity(*features).mean()
+    assert same_direction < 0.8
