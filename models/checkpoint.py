@@ -28,6 +28,7 @@ class Checkpoint:
     encoder: str
     config: dict[str, Any]
     weights: bytes  # the safetensors file, as stored
+    folder: Path
     training: dict[str, Any] | None = None
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -42,7 +43,7 @@ def save_checkpoint(folder: str | os.PathLike, encoder: str, config: dict[str, A
     document = {"encoder": encoder, "config": config, "training": training}
     write_atomic(folder / WEIGHTS_FILE, weights)
     write_atomic(folder / CONFIG_FILE, (json.dumps(document, indent=2, sort_keys=True) + "\n").encode())
-    return Checkpoint(encoder, config, weights, training)
+    return Checkpoint(encoder, config, weights, folder, training)
 
 
 def load_checkpoint(folder: str | os.PathLike, encoder: str | None = None) -> Checkpoint:
@@ -65,4 +66,4 @@ def load_checkpoint(folder: str | os.PathLike, encoder: str | None = None) -> Ch
         load(weights)
     except Exception as error:  # safetensors raises its own error types for corrupt files
         raise EncoderError(f"{folder / WEIGHTS_FILE}: unreadable safetensors file ({error})") from None
-    return Checkpoint(name, config, weights, document.get("training"))
+    return Checkpoint(name, config, weights, folder, document.get("training"))

@@ -91,7 +91,7 @@ class LearnedEncoder(Encoder):
             torch.manual_seed(self.preprocess["seed"])
             self.network = self.build_network(config["network"])
         if loaded is not None:
-            self.load_weights(loaded.state_dict(), checkpoint or BUNDLED / self.name)
+            self.load_weights(loaded.state_dict(), loaded.folder)
         self.device = torch.device(device)
         self.network.to(self.device).eval()
 

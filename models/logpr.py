@@ -100,11 +100,14 @@ class LoGPRNet(nn.Module):
             self.image_to_lidar = AttentionBlock(channels, heads)
             self.fused_head = nn.Linear(2 * channels, dim)
 
+    def point_features(self, points: torch.Tensor) -> torch.Tensor:
+        return self.pointnet(fourier_features(points))
+
     def lidar_tokens(self, points: torch.Tensor) -> torch.Tensor:
         mapping = PointVoxelMap(points, self.conv_voxel)
         offsets = points / self.conv_voxel - torch.floor(points / self.conv_voxel) - 0.5
         voxels = self.unet(mapping.to_voxels(self.voxel_embed(offsets)))
-        tokens = self.pointnet(fourier_features(points)) + mapping.to_points(voxels)
+        tokens = self.point_features(points) + mapping.to_points(voxels)
         for block in self.transformer:
             tokens = block(tokens)
         return tokens

@@ -4,7 +4,6 @@ import torch
 
 from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import EncoderError, get_encoder
-from lidarplace.models.logpr import fourier_features
 from lidarplace.scans.io import read_scan
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -67,6 +66,6 @@ def test_point_features_see_range_as_well_as_direction():
     torch.manual_seed(0)
     network = get_encoder("logpr", weights="random").network
     directions = torch.nn.functional.normalize(torch.randn(500, 3) * torch.tensor([1.0, 1.0, 0.1]), dim=1)
-    features = [network.pointnet(fourier_features(directions * radius)) for radius in (20.0, 30.0)]
+    features = [network.point_features(directions * radius) for radius in (20.0, 30.0)]
     same_direction = torch.nn.functional.cosine_similarity(*features).mean()
     assert same_direction < 0.8
