@@ -87,7 +87,9 @@ CHILD = textwrap.dedent(
     number = len(database) // {batch}
     while True:
         ids = database.add(batch_of(number))
-        print(number, ids[0], ids[-1], flush=True)  # acknowledged
+        # acknowledged, in one write: with PYTHONUNBUFFERED, print's pieces are separate writes a kill can split
+        sys.stdout.write(f"{{number}} {{ids[0]}} {{ids[-1]}}\\n")
+        sys.stdout.flush()
         if number % 4 == 3:
             database.flush()  # a snapshot may be cut short by the kill too
         number += 1
