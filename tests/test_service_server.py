@@ -154,7 +154,8 @@ def test_build_in_flight_queries_go_on_writes_wait_restart_interrupts(tmp_path):
             client.add_places("a", [street_scan(100 + i) for i in range(3)],
                               [{"session": "q", "frame": i} for i in range(3)])
             job = client.submit_job("build", sequence="long", database="a", batch_size=1)
-            wait_state(client, job.id, lambda j: j.state == "running" and j.progress > 0)
+            # two frames stored: at least 5 places, so every query below has its full top 5
+            wait_state(client, job.id, lambda j: j.state == "running" and j.progress * 200 >= 2)
             with pytest.raises(ApiError) as refused:
                 client.add_place("a", street_scan(1), "q", 99)
             assert refused.value.status == 409 and "another writer" in refused.value.detail
