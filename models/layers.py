@@ -104,22 +104,26 @@ class PointVoxelMap:
     """Which voxel each point of a batch of equal-sized clouds (B, N, 3) falls in, at `voxel_size` metres.
 
     `to_voxels` averages point features per voxel into a SparseTensor; `to_points` hands each point the
-    feature of its voxel (SPVConv's voxelise and devoxelise with nearest interpolation).
+    feature of its voxel (SPVConv's voxelise and devoxelise with nearest interpolation). With a `period`
+    the first coordinate wraps around (cylindrical coordinates in [0, period) along the azimuth).
     """
 
-    def __init__(self, points: torch.Tensor, voxel_size: float):
+    def __init__(self, points: torch.Tensor, voxel_size: float, period: int | None = None):
         batch, count = points.shape[:2]
         grid = torch.floor(points / voxel_size).long().reshape(-1, 3)
+        if period is not None:
+            grid[:, 0] %= period
         batch_index = torch.arange(batch, device=points.device).repeat_interleave(count)[:, None]
         self.coords, self.inverse = torch.unique(torch.cat([batch_index, grid], 1), dim=0, return_inverse=True)
         self.counts = torch.zeros(len(self.coords), device=points.device).index_add_(
             0, self.inverse, torch.ones(len(self.inverse), device=points.device))
         self.shape = (batch, count)
+        self.period = period
 
     def to_voxels(self, feats: torch.Tensor) -> SparseTensor:
         flat = feats.reshape(-1, feats.shape[-1])
         total = flat.new_zeros(len(self.coords), flat.shape[1]).index_add(0, self.inverse, flat)
-        return SparseTensor(self.coords, total / self.counts[:, None])
+        return SparseTensor(self.coords, total / self.counts[:, None], period=self.period)
 
     def to_points(self, voxels: SparseTensor) -> torch.Tensor:
         return voxels.feats[self.inverse].reshape(*self.shape, -1)

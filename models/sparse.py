@@ -10,6 +10,8 @@ Coordinates are int64 (N, 4) rows of (batch, x, y, z) in voxel units of the tens
 convolution matches dense `conv3d` with padding (k - 1) // 2 for odd kernels (0 for even ones), evaluated at
 the active output sites: the input sites for submanifold convolutions (stride 1), the sites coords // stride
 for strided ones; `SparseConvTranspose3d` matches dense `conv_transpose3d` with kernel = stride at given sites.
+A tensor with a `period` wraps around along x (an azimuth axis, coordinates in [0, period)): there the
+convolution matches dense `conv3d` with circular padding along x.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class SparseTensor:
     coords: torch.Tensor  # (N, 4) int64: batch, x, y, z
     feats: torch.Tensor  # (N, C)
     stride: int = 1  # voxel size of these coordinates, in units of the finest voxel
+    period: int | None = None  # x wraps around after this many finest voxels (a multiple of every stride)
 
     def __post_init__(self):
         if self.coords.ndim != 2 or self.coords.shape[1] != 4:
@@ -35,7 +38,7 @@ class SparseTensor:
             raise ValueError(f"feats must be (N, C) with N = {len(self.coords)}; got {tuple(self.feats.shape)}")
 
     def replace(self, feats: torch.Tensor) -> SparseTensor:
-        return SparseTensor(self.coords, feats, self.stride)
+        return SparseTensor(self.coords, feats, self.stride, self.period)
 
     @property
     def batch_size(self) -> int:
@@ -97,6 +100,8 @@ class SparseConv3d(nn.Module):
         nn.init.kaiming_uniform_(self.weight.view(-1, out_channels).T, a=math.sqrt(5))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.period is not None and x.period % (x.stride * self.stride):
+            raise ValueError(f"a period of {x.period} voxels cannot be strided to {x.stride * self.stride}")
         spatial = x.coords[:, 1:]
         if self.stride == 1:
             out_coords = x.coords
@@ -113,12 +118,14 @@ class SparseConv3d(nn.Module):
         for offset in self.offsets:
             target = out_coords.clone()
             target[:, 1:] = target[:, 1:] * self.stride + offset
+            if x.period is not None:
+                target[:, 1] %= x.period // x.stride
             out_rows, in_rows = _lookup(sorted_keys, order, _keys(target, low, extent))
             pairs.append((in_rows, out_rows))
         feats = _apply(x.feats, pairs, self.weight, len(out_coords))
         if self.bias is not None:
             feats = feats + self.bias
-        return SparseTensor(out_coords, feats, x.stride * self.stride)
+        return SparseTensor(out_coords, feats, x.stride * self.stride, x.period)
 
 
 class SparseConvTranspose3d(nn.Module):
@@ -151,7 +158,7 @@ class SparseConvTranspose3d(nn.Module):
         feats = _apply(x.feats, pairs, self.weight, len(target_coords))
         if self.bias is not None:
             feats = feats + self.bias
-        return SparseTensor(target_coords, feats, x.stride // self.stride)
+        return SparseTensor(target_coords, feats, x.stride // self.stride, x.period)
 
 
 def to_dense(x: SparseTensor, shape: tuple[int, int, int]) -> torch.Tensor:

@@ -68,6 +68,32 @@ def test_sparse_conv_matches_dense(kernel, stride, dilation):
     assert torch.allclose(sparse_weight_grad, weight.grad, atol=1e-10)
 
 
+@pytest.mark.parametrize(("kernel", "stride", "dilation"), [(3, 1, 1), (3, 1, 2), (2, 2, 1), (3, 2, 1)])
+def test_periodic_axis_matches_circular_padding(kernel, stride, dilation):
+    period = 8
+    generator = torch.Generator().manual_seed(3)
+    coords = torch.nonzero(torch.rand(2, period, 6, 5, generator=generator) < 0.3)
+    x = SparseTensor(coords, torch.randn(len(coords), 3, generator=generator, dtype=torch.float64), period=period)
+    conv = SparseConv3d(3, 4, kernel, stride, dilation).double()
+    y = conv(x)
+    pad = (kernel - 1) // 2 * dilation if kernel % 2 else 0
+    dense = to_dense(x, (period, 6 + 2, 5 + 2))
+    wrapped = torch.cat([dense[:, :, period - pad:], dense, dense[:, :, :pad]], 2) if pad else dense
+    expected_grid = F.conv3d(F.pad(wrapped, (pad, pad, pad, pad)), dense_weight(conv), conv.bias.detach(),
+                             stride=stride, dilation=dilation)
+    b, i, j, k = y.coords.T
+    assert y.period == period and int(i.max()) < period // stride
+    assert torch.allclose(y.feats, expected_grid[b, :, i, j, k], atol=1e-10)
+    if pad:  # sites at the two ends of x see each other
+        assert not torch.allclose(y.feats, conv(SparseTensor(x.coords, x.feats)).feats)
+
+
+def test_period_must_fit_the_strides():
+    x = SparseTensor(torch.zeros(1, 4, dtype=torch.long), torch.zeros(1, 3), stride=2, period=6)
+    with pytest.raises(ValueError, match="period of 6"):
+        SparseConv3d(3, 3, 2, stride=2)(x)
+
+
 def test_transposed_conv_matches_dense():
     torch.manual_seed(2)
     fine = random_sparse(density=0.3)
