@@ -81,6 +81,7 @@ class LearnedEncoder(Encoder):
                 raise EncoderError(f"options {', '.join(sorted(options))} cannot change a trained "
                                    f"{self.name} checkpoint; train a new one instead")
             config = loaded.config
+            self._check_config_keys(config, loaded.folder)
         else:
             preprocess = merged(self.preprocess_defaults, options.pop("preprocess", {}), "preprocess")
             config = {"preprocess": preprocess, "network": merged(self.network_defaults, options, self.name),
@@ -108,6 +109,15 @@ class LearnedEncoder(Encoder):
             return load_checkpoint(BUNDLED / self.name, self.name)
         raise EncoderError(f"encoder {self.name!r} has no bundled weights in this installation; pass "
                            f"checkpoint=FOLDER (from `lidarplace train`) or weights='random' for an untrained model")
+
+    def _check_config_keys(self, config: dict[str, Any], source: str | Path) -> None:
+        for part, defaults in (("network", self.network_defaults), ("preprocess", self.preprocess_defaults)):
+            missing, unknown = sorted(set(defaults) - set(config[part])), sorted(set(config[part]) - set(defaults))
+            if missing or unknown:
+                found = "; ".join(text for text in (missing and f"it lacks {', '.join(missing)}",
+                                                    unknown and f"{self.name} has no {', '.join(unknown)}") if text)
+                raise EncoderError(f"{source}: its {part} config does not fit {self.name} version {self.version} "
+                                   f"({found}); it was written by another version: train it again")
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str | Path) -> None:
         """Load trained weights into the network, or say that they were written for another version of it."""
