@@ -1,9 +1,18 @@
 """`logpr`: a LiDAR(-camera) descriptor after LoG-PR.
 
-- LiDAR: `points` sampled from the prepared cloud; PointNet point features and sparse-voxel features (a
-  MinkLoc3D-like sparse U-Net over the points' voxels, handed back to the points) of equal width, added; a
-  self-attention transformer over the points; GeM pooling; batch norm; a linear projection to `dim`.
-  - The PointNet sees sines and cosines of the coordinates at wavelengths of 1 to 128 m (version 3). On raw
+- LiDAR: `points` drawn from the prepared cloud by farthest-point sampling; PointNet point features and
+  sparse-voxel features (a MinkLoc3D-like sparse U-Net over the points' voxels, handed back to the points)
+  of equal width, added; a self-attention transformer over the points; GeM pooling; batch norm; a linear
+  projection to `dim`.
+  - Invariant to yaw (version 4, `sectors`): the voxels are cylindrical, `sectors` azimuth sectors by 1 m of
+    range by 1 m of height, and the sparse convolutions wrap around the azimuth; the PointNet sees range and
+    height, not x and y. A yaw of an even number of sectors leaves the descriptor unchanged (other yaws
+    nearly so); `sectors=0` gives version 3's Cartesian voxels and xyz.
+  - Farthest-point sampling (version 4): with points drawn at random, the descriptor hung on which were
+    drawn (two draws from one scan were nearly as far apart as two places). On the validation worlds the two
+    changes of version 4 raised kitti-logg3d recall@1 from 41.9% to 57.9% and then 68.3% at 30 epochs
+    (docs/encoders.md).
+  - The PointNet sees sines and cosines of its coordinates at wavelengths of 1 to 128 m (version 3). On raw
     xyz, the LayerNorm after its first linear map keeps little but the point's direction: untrained, the
     features of points at r and 1.5 r in one direction had a cosine of 0.98-0.997.
   - The batch norm (version 2) takes out the large component that GeM over positive features shares
@@ -29,10 +38,11 @@ from torch import nn
 
 from lidarplace.models.encoder import Description, EncoderError
 from lidarplace.models.layers import AttentionBlock, GeM, PointVoxelMap, SparseUNet, mlp
-from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder, sample_points
+from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
+from lidarplace.scans.preprocess import farthest_point_sample
 
 LOGPR_DEFAULTS = {"dim": 256, "width": 64, "layers": 2, "heads": 4, "conv_voxel": 1.0, "voxel_width": 32,
-                  "camera": False,
+                  "sectors": 128, "camera": False,
                   "image_size": [128, 384], "image_width": 16}
 
 
@@ -72,17 +82,21 @@ WAVELENGTHS = 2.0 ** np.arange(8)  # metres
 
 
 def fourier_features(points: torch.Tensor) -> torch.Tensor:
-    """(..., 3) coordinates to (..., 6 * len(WAVELENGTHS)) sines and cosines, which keep range as well as direction."""
+    """(..., C) coordinates to (..., 2 * C * len(WAVELENGTHS)) sines and cosines, which keep range as well as
+    direction."""
     phases = points[..., None] * torch.as_tensor(2 * np.pi / WAVELENGTHS, dtype=points.dtype, device=points.device)
     return torch.cat([phases.sin(), phases.cos()], -1).flatten(-2)
 
 
 class LoGPRNet(nn.Module):
-    def __init__(self, dim: int, width: int, layers: int, heads: int, conv_voxel: float, voxel_width: int, camera: bool,
-                 image_size: list[int], image_width: int):
+    def __init__(self, dim: int, width: int, layers: int, heads: int, conv_voxel: float, voxel_width: int,
+                 sectors: int, camera: bool, image_size: list[int], image_width: int):
         super().__init__()
-        self.conv_voxel = conv_voxel
-        self.pointnet = mlp(6 * len(WAVELENGTHS), width // 2, width)
+        if int(sectors) != sectors or sectors < 0 or sectors % 2:
+            raise EncoderError(f"sectors must be 0 (Cartesian voxels) or an even number of azimuth sectors (the "
+                               f"sparse U-Net halves them), got {sectors!r}")
+        self.conv_voxel, self.sectors = conv_voxel, int(sectors)
+        self.pointnet = mlp((4 if sectors else 6) * len(WAVELENGTHS), width // 2, width)
         self.voxel_embed = mlp(3, voxel_width)
         self.unet = SparseUNet(voxel_width, voxel_width, width)
         self.transformer = nn.ModuleList([AttentionBlock(width, heads) for _ in range(layers)])
@@ -101,11 +115,23 @@ class LoGPRNet(nn.Module):
             self.fused_head = nn.Linear(2 * channels, dim)
 
     def point_features(self, points: torch.Tensor) -> torch.Tensor:
+        if self.sectors:
+            points = torch.stack([torch.linalg.vector_norm(points[..., :2], dim=-1), points[..., 2]], -1)
         return self.pointnet(fourier_features(points))
 
+    def voxel_grid(self, points: torch.Tensor) -> torch.Tensor:
+        """Points in voxel units: x, y, z; or, with `sectors`, azimuth sector, range, height, so that a yaw
+        moves the first coordinate only."""
+        if not self.sectors:
+            return points / self.conv_voxel
+        azimuth = torch.remainder(torch.atan2(points[..., 1], points[..., 0]), 2 * np.pi) * (self.sectors / (2 * np.pi))
+        return torch.stack([azimuth, torch.linalg.vector_norm(points[..., :2], dim=-1) / self.conv_voxel,
+                            points[..., 2] / self.conv_voxel], -1)
+
     def lidar_tokens(self, points: torch.Tensor) -> torch.Tensor:
-        mapping = PointVoxelMap(points, self.conv_voxel)
-        offsets = points / self.conv_voxel - torch.floor(points / self.conv_voxel) - 0.5
+        grid = self.voxel_grid(points)
+        mapping = PointVoxelMap(grid, 1.0, self.sectors or None)
+        offsets = grid - torch.floor(grid) - 0.5
         voxels = self.unet(mapping.to_voxels(self.voxel_embed(offsets)))
         tokens = self.point_features(points) + mapping.to_points(voxels)
         for block in self.transformer:
@@ -131,7 +157,7 @@ class LoGPRNet(nn.Module):
 
 class LoGPR(LearnedEncoder):
     name = "logpr"
-    version = "3"
+    version = "4"
     network_defaults = LOGPR_DEFAULTS
     preprocess_defaults = {**PREPROCESS_DEFAULTS, "points": 1024}
 
@@ -140,7 +166,7 @@ class LoGPR(LearnedEncoder):
         return LoGPRNet(**network)
 
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
-        return {"points": sample_points(cloud, self.preprocess["points"], seed)}
+        return {"points": farthest_point_sample(cloud, self.preprocess["points"], seed)}
 
     def image_input(self, image: np.ndarray) -> np.ndarray:
         """(3, H, W) float32 in [0, 1] at the configured size, from an (H, W, 3) uint8 or float RGB image."""

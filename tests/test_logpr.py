@@ -49,6 +49,9 @@ def test_default_size_and_bad_options(scans):
     assert encoder.dim == 256 and encoder.preprocess["points"] == 1024
     with pytest.raises(EncoderError, match="unknown logpr option"):
         get_encoder("logpr", weights="random", clusters=3)
+    for sectors in (-2, 127, 1.5):
+        with pytest.raises(EncoderError, match="even number of azimuth sectors"):
+            get_encoder("logpr", weights="random", sectors=sectors)
 
 
 def test_weights_of_another_version_are_refused(tmp_path):
@@ -57,8 +60,14 @@ def test_weights_of_another_version_are_refused(tmp_path):
     state = {key: value for key, value in encoder.network.state_dict().items() if not key.startswith("pooled_norm")}
     save_checkpoint(tmp_path / "v1", "logpr", {"preprocess": encoder.preprocess,
                                                "network": encoder.config["network"]}, state)
-    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 3 \(Missing key.*pooled_norm"):
+    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 4 \(Missing key.*pooled_norm"):
         get_encoder("logpr", checkpoint=tmp_path / "v1")
+    # version 3 had no `sectors`
+    network = {key: value for key, value in encoder.config["network"].items() if key != "sectors"}
+    save_checkpoint(tmp_path / "v3", "logpr", {"preprocess": encoder.preprocess, "network": network},
+                    encoder.network.state_dict())
+    with pytest.raises(EncoderError, match=r"v3: its network config does not fit logpr version 4 \(it lacks sectors\)"):
+        get_encoder("logpr", checkpoint=tmp_path / "v3")
 
 
 def test_point_features_see_range_as_well_as_direction():
@@ -69,3 +78,40 @@ def test_point_features_see_range_as_well_as_direction():
     features = [network.point_features(directions * radius) for radius in (20.0, 30.0)]
     same_direction = torch.nn.functional.cosine_similarity(*features).mean()
     assert same_direction < 0.8
+
+
+def yawed(points: torch.Tensor, yaw: float) -> torch.Tensor:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return points @ torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=points.dtype).T
+
+
+@pytest.mark.parametrize("sectors", [128, 0])
+def test_cylindrical_grid_makes_the_descriptor_yaw_invariant(scans, sectors):
+    """With azimuth sectors a yaw of an even number of sectors leaves the descriptor as it is (the sparse
+    convolution wraps around the azimuth; its stride-2 level groups sectors in pairs); on the Cartesian grid
+    (sectors=0) it moves it more than another scan does."""
+    torch.manual_seed(0)
+    encoder = get_encoder("logpr", weights="random", sectors=sectors)
+    points = [torch.from_numpy(encoder.network_inputs(encoder.prepare(scan), 0)["points"])[None] for scan in scans]
+
+    def descriptor(cloud):
+        with torch.inference_mode():
+            return encoder.network({"points": cloud})["descriptor"][0]
+
+    reference, other = (descriptor(p) for p in points)
+    moved = [1 - float(reference @ descriptor(yawed(points[0], 2 * np.pi * k / 128))) for k in (2, 38, 64)]
+    to_other = 1 - float(reference @ other)
+    if sectors:
+        assert max(moved) < 0.0001 * to_other, (moved, to_other)
+    else:
+        assert max(moved) > to_other
+
+
+def test_bundled_descriptor_does_not_hang_on_which_points_are_drawn(scans):
+    """Farthest-point sampling: a 5 cm shift of a scan moves the bundled descriptor by under 0.3 of the
+    distance to another place (measured 0.15; points drawn at random gave 0.84)."""
+    encoder = get_encoder("logpr")
+    reference, other = (encoder.encode(scan) for scan in scans)
+    shifted = scans[0].copy()
+    shifted[:, :2] += 0.05
+    assert 1 - reference @ encoder.encode(shifted) < 0.3 * (1 - reference @ other)
