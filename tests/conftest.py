@@ -1,8 +1,17 @@
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+
+
+def rotate_yaw(points: np.ndarray, yaw: float) -> np.ndarray:
+    """A copy of an (N, 3+) cloud turned by `yaw` radians about z (intensity and other columns kept)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rotated = points.copy()
+    rotated[:, 0], rotated[:, 1] = c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1]
+    return rotated
 
 
 @pytest.fixture(scope="session")

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import rotate_yaw
 
 from lidarplace.models import learned
 from lidarplace.models.bspr import BSPR, local_shape
@@ -16,13 +17,6 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 TINY = {"dim": 32, "bev_width": 16, "point_width": 16, "clusters": 4, "voxel_width": 8, "heads": 2,
         "preprocess": {"points": 256, "max_voxels": 2048}}
-
-
-def rotate(points: np.ndarray, yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    rotated = points.copy()
-    rotated[:, 0], rotated[:, 1] = c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1]
-    return rotated
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +66,7 @@ def test_bev_descriptor_is_yaw_invariant(bundled, request, which):
     reference = bundled.bev_descriptor(scan)
     to_other = 1.0 - reference @ bundled.bev_descriptor(other)
     for yaw in np.random.default_rng(5).uniform(-np.pi, np.pi, 4):
-        moved = 1.0 - reference @ bundled.bev_descriptor(rotate(scan, yaw))
+        moved = 1.0 - reference @ bundled.bev_descriptor(rotate_yaw(scan, yaw))
         assert moved < 0.03 and moved < 0.1 * to_other, (yaw, moved, to_other)
 
 
@@ -90,7 +84,7 @@ def test_rerank_finds_the_yaw_and_prefers_the_same_place(encoder, request, which
     scan, other = request.getfixturevalue(which)
     sector = 2 * np.pi / encoder.preprocess["sectors"]
     for yaw in np.random.default_rng(3).uniform(-np.pi, np.pi, 3):
-        query, same, elsewhere = encoder.describe_batch([scan, rotate(scan, yaw), other])
+        query, same, elsewhere = encoder.describe_batch([scan, rotate_yaw(scan, yaw), other])
         assert query.payload.dtype == np.float16 and query.payload.shape == (4, 16, 96)
         reranked = encoder.rerank(query.payload, np.stack([same.payload, elsewhere.payload]))
         assert reranked.distances[0] < 0.5 * reranked.distances[1], reranked.distances

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import rotate_yaw
 
 from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import EncoderError, get_encoder
@@ -80,11 +81,6 @@ def test_point_features_see_range_as_well_as_direction():
     assert same_direction < 0.8
 
 
-def yawed(points: torch.Tensor, yaw: float) -> torch.Tensor:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return points @ torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=points.dtype).T
-
-
 @pytest.mark.parametrize("sectors", [128, 0])
 def test_cylindrical_grid_makes_the_descriptor_yaw_invariant(scans, sectors):
     """With azimuth sectors a yaw of an even number of sectors leaves the descriptor as it is (the sparse
@@ -92,14 +88,14 @@ def test_cylindrical_grid_makes_the_descriptor_yaw_invariant(scans, sectors):
     (sectors=0) it moves it more than another scan does."""
     torch.manual_seed(0)
     encoder = get_encoder("logpr", weights="random", sectors=sectors)
-    points = [torch.from_numpy(encoder.network_inputs(encoder.prepare(scan), 0)["points"])[None] for scan in scans]
+    points = [encoder.network_inputs(encoder.prepare(scan), 0)["points"] for scan in scans]
 
     def descriptor(cloud):
         with torch.inference_mode():
-            return encoder.network({"points": cloud})["descriptor"][0]
+            return encoder.network({"points": torch.from_numpy(cloud)[None]})["descriptor"][0]
 
     reference, other = (descriptor(p) for p in points)
-    moved = [1 - float(reference @ descriptor(yawed(points[0], 2 * np.pi * k / 128))) for k in (2, 38, 64)]
+    moved = [1 - float(reference @ descriptor(rotate_yaw(points[0], 2 * np.pi * k / 128))) for k in (2, 38, 64)]
     to_other = 1 - float(reference @ other)
     if sectors:
         assert max(moved) < 0.0001 * to_other, (moved, to_other)
@@ -109,7 +105,7 @@ def test_cylindrical_grid_makes_the_descriptor_yaw_invariant(scans, sectors):
 
 def test_bundled_descriptor_does_not_hang_on_which_points_are_drawn(scans):
     """Farthest-point sampling: a 5 cm shift of a scan moves the bundled descriptor by under 0.3 of the
-    distance to another place (measured 0.15; points drawn at random gave 0.84)."""
+    distance to another place (measured 0.15; the same weights with points drawn at random, 1.22)."""
     encoder = get_encoder("logpr")
     reference, other = (encoder.encode(scan) for scan in scans)
     shifted = scans[0].copy()

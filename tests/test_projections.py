@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from conftest import rotate_yaw
 
 from lidarplace.scans.preprocess import CloudError
 from lidarplace.scans.projections import (
@@ -15,14 +16,6 @@ from lidarplace.scans.sensors import UnknownSensorError, get_sensor
 
 def cloud(*rows):
     return np.array(rows, dtype=np.float32)
-
-
-def rotate_yaw(points, yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = points.copy()
-    out[:, 0] = c * points[:, 0] - s * points[:, 1]
-    out[:, 1] = s * points[:, 0] + c * points[:, 1]
-    return out
 
 
 def spherical(range_, yaw, pitch, intensity=0.0):

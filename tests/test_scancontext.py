@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 from conftest import DATA as REAL
+from conftest import rotate_yaw
 
 from lidarplace.models.encoder import EncoderError, available_encoders, get_encoder, register_encoder
 from lidarplace.models.scancontext import ScanContext
@@ -13,11 +14,6 @@ def read_kitti(relative: str) -> np.ndarray:
     from lidarplace.scans.io import read_scan
 
     return read_scan(REAL / relative).points
-
-
-def rotate_z(points: np.ndarray, yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return points @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +57,14 @@ def test_vector_is_the_normalised_ring_key(encoder, structured_scene):
     np.testing.assert_allclose(description.vector, ring_key / np.linalg.norm(ring_key), rtol=1e-5)
     assert description.vector.dtype == np.float32 and description.vector.shape == (encoder.dim,)
     # ring key is invariant to yaw up to the sector quantisation
-    rotated = encoder.encode(rotate_z(structured_scene, 1.0))
+    rotated = encoder.encode(rotate_yaw(structured_scene, 1.0))
     assert float(rotated @ description.vector) > 0.999
 
 
 @pytest.mark.parametrize("degrees", [0.0, 37.0, 90.0, -120.0, 179.0])
 def test_yaw_recovers_a_known_rotation(encoder, structured_scene, degrees):
     candidate = encoder.describe(structured_scene)
-    query = encoder.describe(rotate_z(structured_scene, np.radians(degrees)))  # query = Rz(d) candidate
+    query = encoder.describe(rotate_yaw(structured_scene, np.radians(degrees)))  # query = Rz(d) candidate
     result = encoder.rerank(query.payload, candidate.payload[None])
     # candidate_R_query = Rz(-d)
     error = (np.degrees(result.yaws[0]) + degrees + 180) % 360 - 180
