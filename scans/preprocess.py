@@ -162,27 +162,20 @@ def random_sample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
 
 
 def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
-    """Indices of ``min(count, N)`` points chosen by farthest-point sampling from a seeded random start.
+    """Indices, ascending, of ``min(count, N)`` points chosen by farthest-point sampling from a seeded random
+    start.
 
-    Each step is one vectorised pass over all points (O(N) per chosen point), done on contiguous coordinate
-    columns into preallocated buffers, which is several times faster than broadcasting (N, 3) arrays.
+    open3d samples (half the time of a vectorised numpy loop on a 6k-point KITTI cloud, the same points) but
+    returns points, not indices, so each point's index travels through it as its normal.
     """
-    columns = np.ascontiguousarray(as_cloud(points)[:, :3].T)
-    count = min(_sample_count(count), columns.shape[1])
-    chosen = np.empty(count, dtype=np.int64)
-    chosen[0] = np.random.default_rng(seed).integers(columns.shape[1])
-    nearest = np.full(columns.shape[1], np.inf, dtype=np.float32)
-    squared, term = np.empty_like(nearest), np.empty_like(nearest)
-    for step in range(1, count):
-        last = columns[:, chosen[step - 1]]
-        np.subtract(columns[0], last[0], out=squared)
-        np.multiply(squared, squared, out=squared)
-        for axis in (1, 2):
-            np.subtract(columns[axis], last[axis], out=term)
-            squared += np.multiply(term, term, out=term)
-        np.minimum(nearest, squared, out=nearest)
-        chosen[step] = np.argmax(nearest)
-    return chosen
+    import open3d as o3d
+
+    xyz = as_cloud(points)[:, :3].astype(np.float64)
+    count = min(_sample_count(count), len(xyz))
+    start = int(np.random.default_rng(seed).integers(len(xyz)))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    cloud.normals = o3d.utility.Vector3dVector(np.repeat(np.arange(len(xyz), dtype=np.float64)[:, None], 3, axis=1))
+    return np.asarray(cloud.farthest_point_down_sample(count, start).normals)[:, 0].astype(np.int64)
 
 
 def farthest_point_sample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
