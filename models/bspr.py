@@ -6,15 +6,19 @@
   sectors leaves them unchanged, other yaws nearly so); its match map, a 1x1 projection of the feature map,
   rotates with the scan and is the place's payload: `rerank` compares two maps at every circular shift and
   returns the distance at the best one and that shift as the yaw.
-- Sparse branch: `points` sampled from the prepared cloud. Point features by LPFE (BSPR-Net): local PCA
-  shape features of each point's ball (linearity, planarity, scattering, verticality) with its height, then
-  KNN neighbourhoods with a positional encoding of (p_i, p_j, p_i - p_j, |p_i - p_j|) and attention-weighted
-  aggregation. Voxel features from a small sparse U-Net (`lidarplace.models.sparse`) over the points'
-  voxels, handed back to the points and added (SPVConv's point-voxel fusion); NetVLAD.
+- Sparse branch: `points` drawn from the prepared cloud by farthest-point sampling. Point features by LPFE
+  (BSPR-Net): local PCA shape features of each point's ball (linearity, planarity, scattering, verticality)
+  with its height, then KNN neighbourhoods with a positional encoding of (p_i, p_j, p_i - p_j, |p_i - p_j|)
+  and attention-weighted aggregation. Voxel features from a small sparse U-Net (`lidarplace.models.sparse`)
+  over the points' voxels, handed back to the points and added (SPVConv's point-voxel fusion); batch norm,
+  then NetVLAD. Without the batch norm (version 2) the point features shared one large component and the
+  NetVLAD output was the same for every scan.
 - Fusion (BSPR-Net eqs. 18-21): the BEV ring tokens and the sparse NetVLAD cluster tokens go through
   self-attention, then each branch attends to the other (bidirectional cross-attention, residual), the two
   are flattened, concatenated and projected to `dim`; a linear skip from the BEV ring tokens is added (the
-  fused projection alone scored far below the BEV branch, docs/encoders.md), then L2 normalisation.
+  fused projection alone scored far below the BEV branch, docs/encoders.md), then batch norm and L2
+  normalisation (without the batch norm, the attention blocks' residual streams grew a component shared by
+  every scan, and the fused descriptor collapsed once the sparse branch carried something).
 """
 
 from __future__ import annotations
@@ -37,11 +41,12 @@ from lidarplace.models.layers import (
     knn,
     mlp,
 )
-from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder, sample_points
+from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
+from lidarplace.scans.preprocess import farthest_point_sample
 from lidarplace.scans.projections import polar_image
 
-BSPR_PREPROCESS = {**PREPROCESS_DEFAULTS, "points": 1024, "neighbours": 12, "rings": 32, "sectors": 96,
-                   "polar_range": 60.0, "height_offset": 2.0}
+BSPR_PREPROCESS = {**PREPROCESS_DEFAULTS, "max_range": 80.0, "points": 1024, "neighbours": 12, "rings": 32,
+                   "sectors": 96, "polar_range": 80.0, "height_offset": 2.0}
 BSPR_DEFAULTS = {"dim": 256, "bev_width": 64, "bev_rings": 16, "frequencies": 8, "match_channels": 4,
                  "point_width": 64, "clusters": 8, "ball_radius": 1.5, "conv_voxel": 1.0, "voxel_width": 32,
                  "heads": 4}
@@ -131,13 +136,15 @@ class SparseBranch(nn.Module):
         self.lpfe = LPFE(width, radius)
         self.voxel_embed = mlp(3, voxel_width)
         self.unet = SparseUNet(voxel_width, voxel_width, width)
+        self.point_norm = nn.BatchNorm1d(width)
         self.vlad = NetVLAD(width, clusters)
 
     def forward(self, points: torch.Tensor, index: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
         mapping = PointVoxelMap(points, self.conv_voxel)
         offsets = points / self.conv_voxel - torch.floor(points / self.conv_voxel) - 0.5
         voxels = self.unet(mapping.to_voxels(self.voxel_embed(offsets)))
-        return self.vlad(self.lpfe(points, index, distance) + mapping.to_points(voxels))
+        features = self.lpfe(points, index, distance) + mapping.to_points(voxels)
+        return self.vlad(self.point_norm(features.transpose(1, 2)).transpose(1, 2))
 
 
 class BSPRNet(nn.Module):
@@ -154,6 +161,7 @@ class BSPRNet(nn.Module):
         self.bev_cross, self.sparse_cross = AttentionBlock(width, heads), AttentionBlock(width, heads)
         self.project = nn.Linear((bev_rings + clusters) * width, dim)
         self.bev_skip = nn.Linear(bev_rings * width, dim)
+        self.descriptor_norm = nn.BatchNorm1d(dim)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
         bev, match = self.bev(batch["polar"])
@@ -164,13 +172,13 @@ class BSPRNet(nn.Module):
         sparse_fused = self.sparse_cross(sparse_self, bev_self)
         descriptor = (self.project(torch.cat([bev_fused.flatten(1), sparse_fused.flatten(1)], 1))
                       + self.bev_skip(bev.flatten(1)))
-        return {"descriptor": F.normalize(descriptor, dim=1), "match": match,
+        return {"descriptor": F.normalize(self.descriptor_norm(descriptor), dim=1), "match": match,
                 "branches": [F.normalize(bev.flatten(1), dim=1), NetVLAD.flatten(sparse)]}
 
 
 class BSPR(LearnedEncoder):
     name = "bspr"
-    version = "2"
+    version = "3"
     network_defaults = BSPR_DEFAULTS
     preprocess_defaults = BSPR_PREPROCESS
 
@@ -187,7 +195,7 @@ class BSPR(LearnedEncoder):
         return np.stack([np.log1p(density), np.clip(height, 0.0, None) / 10.0]).astype(np.float32)
 
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
-        points = sample_points(cloud, self.preprocess["points"], seed)
+        points = farthest_point_sample(cloud, self.preprocess["points"], seed)
         neighbours, distances = knn(points, self.preprocess["neighbours"])
         return {"polar": self.polar(cloud), "points": points, "neighbours": neighbours, "distances": distances}
 

@@ -28,7 +28,7 @@ from torch import nn
 
 from lidarplace.models.checkpoint import Checkpoint, load_checkpoint
 from lidarplace.models.encoder import Description, Encoder, EncoderError, check_points
-from lidarplace.scans.preprocess import random_sample, voxel_downsample
+from lidarplace.scans.preprocess import voxel_downsample
 
 BUNDLED = Path(__file__).resolve().parent / "weights"
 
@@ -60,11 +60,6 @@ def prepare_cloud(points: np.ndarray, preprocess: dict[str, Any]) -> np.ndarray:
     if len(voxels) > preprocess["max_voxels"]:
         voxels = voxels[rng.choice(len(voxels), preprocess["max_voxels"], replace=False)]
     return voxels
-
-
-def sample_points(cloud: np.ndarray, count: int, seed: int) -> np.ndarray:
-    """Exactly `count` points of a prepared cloud (all of them repeated in turn when it has fewer)."""
-    return random_sample(cloud, count, seed=seed)
 
 
 class LearnedEncoder(Encoder):

@@ -79,6 +79,21 @@ def test_bev_branch_is_exactly_invariant_to_rolled_sectors(encoder, kitti):
     torch.testing.assert_close(rolled_match, torch.roll(match, 17, dims=3), atol=1e-5, rtol=1e-4)
 
 
+def test_bundled_sparse_and_fused_descriptors_tell_places_apart(bundled, kitti):
+    """Version 2's sparse branch had collapsed: 2e-6 cosine distance between these two KITTI places. Now the
+    sparse branch puts them more than 0.001 apart and the fused descriptor more than 0.01 (measured 0.0041
+    and 0.051), and a 5 cm shift of the scan moves each by under 0.3 of that (measured 0.19 and 0.009)."""
+    shifted = kitti[0].copy()
+    shifted[:, :2] += 0.05
+    batch = bundled.collate([bundled.network_inputs(bundled.prepare(scan), bundled.preprocess["seed"])
+                             for scan in (*kitti, shifted)])
+    with torch.inference_mode():
+        output = bundled.network(batch)
+    for name, vectors, floor in (("sparse", output["branches"][1], 0.001), ("fused", output["descriptor"], 0.01)):
+        to_other, moved = float(1 - vectors[0] @ vectors[1]), float(1 - vectors[0] @ vectors[2])
+        assert to_other > floor and moved < 0.3 * to_other, (name, to_other, moved)
+
+
 @pytest.mark.parametrize("which", ["kitti", "simulated"])
 def test_rerank_finds_the_yaw_and_prefers_the_same_place(encoder, request, which):
     scan, other = request.getfixturevalue(which)
@@ -177,7 +192,7 @@ def test_preprocessing_budget(kitti):
     encoder = BSPR(weights="random", **TINY)
     cloud = encoder.prepare(kitti[0])
     assert cloud.shape[1] == 3 and len(cloud) <= 2048
-    assert np.sqrt((cloud ** 2).sum(1)).max() <= 60.0 + 1e-3
+    assert np.sqrt((cloud ** 2).sum(1)).max() <= encoder.preprocess["max_range"] + 1e-3
     inputs = encoder.network_inputs(cloud, 0)
     assert inputs["points"].shape == (256, 3) and inputs["polar"].shape == (2, 32, 96)
     assert inputs["neighbours"].shape == (256, 12) and (inputs["neighbours"][:, 0] == np.arange(256)).all()

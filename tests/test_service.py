@@ -93,7 +93,8 @@ def test_query_returns_the_scan_itself_first_with_pose_and_timings(filled, real_
                          headers={"content-type": "application/octet-stream"}).json()
     assert [m["rank"] for m in result["matches"]] == [1, 2, 3]
     best = result["matches"][0]
-    assert best["frame"] == 198 and best["distance"] < 1e-6 and abs(best["yaw_deg"]) < 1e-6
+    # the distance of a scan to itself is 0 up to the float32 rounding of the FFT correlation
+    assert best["frame"] == 198 and best["distance"] < 1e-5 and abs(best["yaw_deg"]) < 1e-6
     assert best["pose"][0][3] == 198 and best["timestamp"] == pytest.approx(19.8)
     assert result["matches"][1]["frame"] == 199  # the next frame, 1 m on
     assert set(result["timings_ms"]) == {"decode", "preprocess", "encode", "search", "verify", "total"}

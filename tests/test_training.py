@@ -113,7 +113,7 @@ def test_losses_by_hand():
 @pytest.mark.parametrize("loss", sorted(LOSSES))
 def test_a_few_steps_lower_the_loss(frames, loss):
     encoder = get_encoder("bspr", weights="random", preprocess=PREPROCESS, **NETWORK)
-    index = PairSampler(frames, 3.0, 30.0).batch(8, np.random.default_rng(1))
+    index = PairSampler(frames, 3.0, 30.0).batch(16, np.random.default_rng(1))
     positive, negative = (torch.from_numpy(m) for m in pair_masks(frames, index, 3.0, 20.0))
     batch = encoder.collate([encoder.network_inputs(frames.clouds[i], 0) for i in index])
     optimizer = torch.optim.Adam(encoder.network.parameters(), lr=1e-3)
