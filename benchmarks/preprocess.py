@@ -160,7 +160,7 @@ def main():
         ("range image 64x2000", lambda: range_image(points, hdl64), lambda: reference_range_image(points, hdl64),
          "lexsort nearest"),
         (f"FPS {SAMPLES} of voxels", lambda: farthest_point_indices(voxels, SAMPLES),
-         lambda: reference_farthest_points(voxels, SAMPLES, 0), "broadcast (N, 3)"),
+         lambda: np.sort(reference_farthest_points(voxels, SAMPLES, 0)), "broadcast (N, 3)"),
         ("ground plane", lambda: fit_ground_plane(points), lambda: open3d_ground(points),
          "open3d segment_plane"),
     ]
