@@ -34,12 +34,12 @@ from lidarplace.models.encoder import EncoderError, Reranked, wrap_angle
 from lidarplace.models.layers import (
     AttentionBlock,
     NetVLAD,
-    PointVoxelMap,
     SparseUNet,
     aligned_similarity,
     gather_neighbours,
     knn,
     mlp,
+    voxel_point_features,
 )
 from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
 from lidarplace.scans.preprocess import farthest_point_sample
@@ -140,10 +140,8 @@ class SparseBranch(nn.Module):
         self.vlad = NetVLAD(width, clusters)
 
     def forward(self, points: torch.Tensor, index: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
-        mapping = PointVoxelMap(points, self.conv_voxel)
-        offsets = points / self.conv_voxel - torch.floor(points / self.conv_voxel) - 0.5
-        voxels = self.unet(mapping.to_voxels(self.voxel_embed(offsets)))
-        features = self.lpfe(points, index, distance) + mapping.to_points(voxels)
+        features = (self.lpfe(points, index, distance)
+                    + voxel_point_features(points / self.conv_voxel, self.voxel_embed, self.unet))
         return self.vlad(self.point_norm(features.transpose(1, 2)).transpose(1, 2))
 
 

@@ -101,22 +101,23 @@ def gather_neighbours(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor
 
 
 class PointVoxelMap:
-    """Which voxel each point of a batch of equal-sized clouds (B, N, 3) falls in, at `voxel_size` metres.
+    """Which voxel each point of a batch of equal-sized clouds (B, N, 3), in voxel units, falls in.
 
     `to_voxels` averages point features per voxel into a SparseTensor; `to_points` hands each point the
     feature of its voxel (SPVConv's voxelise and devoxelise with nearest interpolation). With a `period`
     the first coordinate wraps around (cylindrical coordinates in [0, period) along the azimuth).
     """
 
-    def __init__(self, points: torch.Tensor, voxel_size: float, period: int | None = None):
-        batch, count = points.shape[:2]
-        grid = torch.floor(points / voxel_size).long().reshape(-1, 3)
+    def __init__(self, grid: torch.Tensor, period: int | None = None):
+        batch, count = grid.shape[:2]
+        device = grid.device
+        voxels = torch.floor(grid).long().reshape(-1, 3)
         if period is not None:
-            grid[:, 0] %= period
-        batch_index = torch.arange(batch, device=points.device).repeat_interleave(count)[:, None]
-        self.coords, self.inverse = torch.unique(torch.cat([batch_index, grid], 1), dim=0, return_inverse=True)
-        self.counts = torch.zeros(len(self.coords), device=points.device).index_add_(
-            0, self.inverse, torch.ones(len(self.inverse), device=points.device))
+            voxels[:, 0] %= period
+        batch_index = torch.arange(batch, device=device).repeat_interleave(count)[:, None]
+        self.coords, self.inverse = torch.unique(torch.cat([batch_index, voxels], 1), dim=0, return_inverse=True)
+        self.counts = torch.zeros(len(self.coords), device=device).index_add_(
+            0, self.inverse, torch.ones(len(self.inverse), device=device))
         self.shape = (batch, count)
         self.period = period
 
@@ -127,6 +128,16 @@ class PointVoxelMap:
 
     def to_points(self, voxels: SparseTensor) -> torch.Tensor:
         return voxels.feats[self.inverse].reshape(*self.shape, -1)
+
+
+def voxel_point_features(grid: torch.Tensor, embed: nn.Module, unet: nn.Module,
+                         period: int | None = None) -> torch.Tensor:
+    """Each point's feature from a sparse U-Net over the voxels of `grid` ((B, N, 3) points in voxel units):
+    the points' offsets inside their voxels, embedded and averaged per voxel, through `unet`, and handed back
+    to the points (SPVConv's point-voxel fusion)."""
+    mapping = PointVoxelMap(grid, period)
+    offsets = grid - torch.floor(grid) - 0.5
+    return mapping.to_points(unet(mapping.to_voxels(embed(offsets))))
 
 
 class SparseBlock(nn.Module):

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lidarplace.models.encoder import Description, EncoderError
-from lidarplace.models.layers import AttentionBlock, GeM, PointVoxelMap, SparseUNet, mlp
+from lidarplace.models.layers import AttentionBlock, GeM, SparseUNet, mlp, voxel_point_features
 from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
 from lidarplace.scans.preprocess import farthest_point_sample
 
@@ -129,11 +129,8 @@ class LoGPRNet(nn.Module):
                             points[..., 2] / self.conv_voxel], -1)
 
     def lidar_tokens(self, points: torch.Tensor) -> torch.Tensor:
-        grid = self.voxel_grid(points)
-        mapping = PointVoxelMap(grid, 1.0, self.sectors or None)
-        offsets = grid - torch.floor(grid) - 0.5
-        voxels = self.unet(mapping.to_voxels(self.voxel_embed(offsets)))
-        tokens = self.point_features(points) + mapping.to_points(voxels)
+        tokens = self.point_features(points) + voxel_point_features(
+            self.voxel_grid(points), self.voxel_embed, self.unet, self.sectors or None)
         for block in self.transformer:
             tokens = block(tokens)
         return tokens
