@@ -52,6 +52,12 @@ def train(
                                                  help="Coarse positives: same world, closer than this (m)."),
     coarse_negative_radius: float = typer.Option(TRAINER["coarse_negative_radius"],
                                                  help="Coarse negatives: farther than this (m)."),
+    ordered_weight: float = typer.Option(TRAINER["ordered_weight"],
+                                         help="Weight of ordered triplets: of two frames of a world, the one at least "
+                                              "--ordered-gap nearer the anchor (within the coarse positive radius) "
+                                              "ranks nearer."),
+    ordered_gap: float = typer.Option(TRAINER["ordered_gap"], help="Ordered triplets: metres nearer (m)."),
+    ordered_margin: float = typer.Option(TRAINER["ordered_margin"], help="Ordered triplets: margin."),
     nearby_negatives: bool = typer.Option(TRAINER["nearby_negatives"],
                                           help="Pair half the anchors with frames one to two negative radii away, so "
                                                "that batches hold close negatives."),
@@ -92,6 +98,7 @@ def train(
             margin=margin, branch_weight=branch_weight, match_weight=match_weight,
             positive_radius=positive_radius, negative_radius=negative_radius, coarse_weight=coarse_weight,
             coarse_positive_radius=coarse_positive_radius, coarse_negative_radius=coarse_negative_radius,
+            ordered_weight=ordered_weight, ordered_gap=ordered_gap, ordered_margin=ordered_margin,
             nearby_negatives=nearby_negatives, one_world_batches=one_world_batches,
             validation_protocol=validation_protocol,
             augmentation=Augmentation(yaw=not no_yaw, translation=translation, dropout=dropout, flip=flip),

@@ -10,7 +10,7 @@ from lidarplace.models.encoder import get_encoder
 from lidarplace.models.training.augment import Augmentation
 from lidarplace.models.training.data import load_frames
 from lidarplace.models.training.loop import PairSampler, TrainConfig, pair_masks, train
-from lidarplace.models.training.losses import LOSSES, batch_hard_triplet, multi_similarity
+from lidarplace.models.training.losses import LOSSES, batch_hard_triplet, multi_similarity, ordered_triplets
 from lidarplace.scans.synthetic import simulate
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -110,6 +110,18 @@ def test_losses_by_hand():
     assert float(multi_similarity(hard, positive, negative)) == pytest.approx(expected, rel=1e-5)
 
 
+def test_ordered_triplets_by_hand():
+    metres = torch.cdist(*[torch.tensor([[0.0], [5.0], [30.0]])] * 2)  # three frames along a road
+    distance = torch.tensor([[0.0, 0.5, 0.3], [0.5, 0.0, 0.9], [0.3, 0.9, 0.0]])
+    one_world = torch.ones(3, 3, dtype=torch.bool)
+    # within 25 m and 10 m nearer than another frame: (0, 1, 2) hinges at 0.5 - 0.3 + 0.1, (1, 0, 2) is satisfied
+    loss = ordered_triplets(distance, metres, one_world, radius=25.0, gap=10.0, margin=0.1)
+    assert float(loss) == pytest.approx(0.15)
+    two_worlds = torch.tensor([[1, 1, 0], [1, 1, 0], [0, 0, 1]], dtype=torch.bool)  # the far frame elsewhere
+    assert float(ordered_triplets(distance, metres, two_worlds, radius=25.0, gap=10.0, margin=0.1)) == 0.0
+    assert float(ordered_triplets(distance, metres, one_world, radius=25.0, gap=30.0, margin=0.1)) == 0.0
+
+
 @pytest.mark.parametrize("loss", sorted(LOSSES))
 def test_a_few_steps_lower_the_loss(frames, loss):
     encoder = get_encoder("bspr", weights="random", preprocess=PREPROCESS, **NETWORK)
@@ -170,11 +182,12 @@ def test_train_checkpoint_resume(world, tmp_path, average_decay):
     assert stored["encoder"] == "bspr" and stored["training"]["config"]["loss"] == "triplet"
 
 
-def test_coarse_losses_add_to_the_first_step(world, tmp_path):
-    def first_loss(coarse_weight: float) -> float:
-        config = _config(world, tmp_path / f"coarse{coarse_weight}", 1, coarse_weight=coarse_weight,
+@pytest.mark.parametrize("weight", ["coarse_weight", "ordered_weight"])
+def test_coarse_and_ordered_losses_add_to_the_first_step(world, tmp_path, weight):
+    def first_loss(value: float) -> float:
+        config = _config(world, tmp_path / f"{weight}{value}", 1, coarse_weight=0.0, ordered_weight=0.0,
                          coarse_positive_radius=10.0, coarse_negative_radius=20.0)  # the 40 m sessions
-        config = config.model_copy(update={"steps_per_epoch": 1, "batch_size": 16})
+        config = config.model_copy(update={"steps_per_epoch": 1, "batch_size": 16, weight: value})
         return train(config, log=lambda line: None)["history"][0]["loss"]
 
     assert first_loss(1.0) > first_loss(0.0) + 1e-3

@@ -32,6 +32,9 @@ class TrainConfig(BaseModel):
     coarse_weight: float = Field(1.0, ge=0)  # weight of the same losses at the coarse radii below
     coarse_positive_radius: float = Field(25.0, gt=0)
     coarse_negative_radius: float = Field(50.0, gt=0)
+    ordered_weight: float = Field(0.0, ge=0)  # weight of ordered triplets within the coarse positive radius
+    ordered_gap: float = Field(10.0, gt=0)  # metres by which an ordered triplet's far frame is farther
+    ordered_margin: float = Field(0.05, gt=0)
     revisit_gap: float = Field(30.0, ge=0)
     nearby_negatives: bool = True
     one_world_batches: bool = True

@@ -17,7 +17,9 @@ descriptor, plus `match_weight` times a triplet loss on the match maps of an enc
 `coarse_weight` adds all of that again with the coarse radii (positives closer than 25 m, pnv's evaluation
 radius; negatives beyond 50 m, as in PointNetVLAD's training tuples), so that a place some metres from
 every database frame still ranks nearby places above distant ones: the fine radii alone push a place 10 m
-away as far as one 1 km away.
+away as far as one 1 km away. `ordered_weight` adds `ordered_triplets` on the descriptor and the match maps:
+of two frames of the anchor's world, the one at least `ordered_gap` metres nearer (and within the coarse
+positive radius) must be nearer in the descriptor, which the coarse radii leave open between 25 and 50 m.
 With `average_decay`, an exponential moving average of the weights is what is validated and saved.
 
 After each epoch the network encodes the validation frames (without augmentation) and recall@1 is scored
@@ -48,7 +50,7 @@ from lidarplace.models.encoder import get_encoder
 from lidarplace.models.learned import LearnedEncoder
 from lidarplace.models.training.config import TrainConfig
 from lidarplace.models.training.data import FrameSet, TrainingDataError, load_frames
-from lidarplace.models.training.losses import LOSSES, aligned_triplet
+from lidarplace.models.training.losses import LOSSES, aligned_distances, aligned_triplet, ordered_triplets
 
 STATE_FILE = "train_state.pt"
 
@@ -252,6 +254,16 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
             loss = loss + config.match_weight * aligned_triplet(output["match"], positive, negative, config.margin)
         return loss
 
+    def ordered_loss(output: dict, index: np.ndarray) -> torch.Tensor:
+        positions = torch.from_numpy(frames.positions[index]).to(encoder.device)
+        metres = torch.cdist(positions, positions)
+        world = torch.from_numpy(frames.world[index]).to(encoder.device)
+        terms = [torch.cdist(output["descriptor"], output["descriptor"])]
+        if "match" in output and config.match_weight:
+            terms.append(aligned_distances(output["match"]))
+        return sum(ordered_triplets(distance, metres, world[:, None] == world[None], config.coarse_positive_radius,
+                                    config.ordered_gap, config.ordered_margin) for distance in terms)
+
     encoder.network.train()
     for epoch in range(start_epoch, config.epochs + 1):
         rng = np.random.default_rng([config.seed, epoch])
@@ -267,6 +279,8 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
             if config.coarse_weight:
                 loss = loss + config.coarse_weight * batch_loss(
                     output, pair_masks(frames, index, config.coarse_positive_radius, config.coarse_negative_radius))
+            if config.ordered_weight:
+                loss = loss + config.ordered_weight * ordered_loss(output, index)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -8,6 +8,10 @@ neither (between the positive and negative radii) do not count.
 - `aligned_triplet`: the same on match maps compared at their best circular shift
   (`lidarplace.models.layers.aligned_similarity`), the distance of unit vectors sqrt(2 - 2 cos).
 - `multi_similarity`: Wang et al. 2019 with their pair mining (epsilon) and weighting (alpha, beta, lambda).
+- `ordered_triplets`: every triplet (a, p, n) of one world with p within `radius` metres of a and n at least
+  `gap` metres farther from a than p, hinge with `margin` on their descriptor distances (mean over those
+  triplets), so that nearer places rank above farther ones through the whole range a pnv query can be from
+  its database, not only at the positive and negative radii.
 """
 
 from __future__ import annotations
@@ -22,10 +26,15 @@ def batch_hard_triplet(descriptors: torch.Tensor, positive: torch.Tensor, negati
     return hard_triplet_of_distances(torch.cdist(descriptors, descriptors), positive, negative, margin)
 
 
+def aligned_distances(maps: torch.Tensor) -> torch.Tensor:
+    """(B, B) distances sqrt(2 - 2 cos) of unit match maps at their best circular shift."""
+    similarity, _ = aligned_similarity(maps[:, None], maps[None, :])
+    return (2.0 - 2.0 * similarity).clamp(min=1e-8).sqrt()
+
+
 def aligned_triplet(maps: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor,
                     margin: float = 0.2) -> torch.Tensor:
-    similarity, _ = aligned_similarity(maps[:, None], maps[None, :])
-    return hard_triplet_of_distances((2.0 - 2.0 * similarity).clamp(min=1e-8).sqrt(), positive, negative, margin)
+    return hard_triplet_of_distances(aligned_distances(maps), positive, negative, margin)
 
 
 def hard_triplet_of_distances(distance: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor,
@@ -52,6 +61,17 @@ def multi_similarity(descriptors: torch.Tensor, positive: torch.Tensor, negative
     positive_term = torch.log1p((torch.exp(-alpha * (similarity - base)) * mined_positive).sum(1)) / alpha
     negative_term = torch.log1p((torch.exp(beta * (similarity - base)) * mined_negative).sum(1)) / beta
     return (positive_term + negative_term)[usable].mean()
+
+
+def ordered_triplets(distance: torch.Tensor, metres: torch.Tensor, same_world: torch.Tensor, radius: float,
+                     gap: float, margin: float) -> torch.Tensor:
+    """`distance`: (B, B) descriptor distances; `metres`: (B, B) distances of the frames' positions."""
+    near = same_world & (metres < radius) & ~torch.eye(len(metres), dtype=torch.bool, device=metres.device)
+    farther = same_world[:, None, :] & (metres[:, None, :] > metres[:, :, None] + gap)
+    triplets = near[:, :, None] & farther
+    if not triplets.any():
+        return distance.sum() * 0.0
+    return torch.relu(distance[:, :, None] - distance[:, None, :] + margin)[triplets].mean()
 
 
 LOSSES = {"triplet": batch_hard_triplet, "multi-similarity": multi_similarity}
