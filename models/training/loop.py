@@ -55,11 +55,16 @@ from lidarplace.models.training.losses import LOSSES, aligned_distances, aligned
 STATE_FILE = "train_state.pt"
 
 
-def pair_masks(frames: FrameSet, index: np.ndarray, positive_radius: float,
-               negative_radius: float) -> tuple[np.ndarray, np.ndarray]:
+def pair_geometry(frames: FrameSet, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, B) metres between the frames of a batch, and whether they share a world."""
     positions = frames.positions[index]
     distance = np.linalg.norm(positions[:, None] - positions[None], axis=2)
-    same_world = frames.world[index][:, None] == frames.world[index][None]
+    return distance, frames.world[index][:, None] == frames.world[index][None]
+
+
+def pair_masks(frames: FrameSet, index: np.ndarray, positive_radius: float,
+               negative_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    distance, same_world = pair_geometry(frames, index)
     different_frame = index[:, None] != index[None]
     positive = same_world & (distance < positive_radius) & different_frame
     negative = ~same_world | (distance > negative_radius)
@@ -255,14 +260,12 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         return loss
 
     def ordered_loss(output: dict, index: np.ndarray) -> torch.Tensor:
-        positions = torch.from_numpy(frames.positions[index]).to(encoder.device)
-        metres = torch.cdist(positions, positions)
-        world = torch.from_numpy(frames.world[index]).to(encoder.device)
+        metres, same_world = (torch.from_numpy(array).to(encoder.device) for array in pair_geometry(frames, index))
         terms = [torch.cdist(output["descriptor"], output["descriptor"])]
         if "match" in output and config.match_weight:
             terms.append(aligned_distances(output["match"]))
-        return sum(ordered_triplets(distance, metres, world[:, None] == world[None], config.coarse_positive_radius,
-                                    config.ordered_gap, config.ordered_margin) for distance in terms)
+        return sum(ordered_triplets(distance, metres, same_world, config.coarse_positive_radius, config.ordered_gap,
+                                    config.ordered_margin) for distance in terms)
 
     encoder.network.train()
     for epoch in range(start_epoch, config.epochs + 1):
