@@ -81,8 +81,8 @@ def test_bev_branch_is_exactly_invariant_to_rolled_sectors(encoder, kitti):
 
 def test_bundled_sparse_and_fused_descriptors_tell_places_apart(bundled, kitti):
     """Version 2's sparse branch had collapsed: 2e-6 cosine distance between these two KITTI places. Now the
-    sparse branch puts them more than 0.001 apart and the fused descriptor more than 0.01 (measured 0.0041
-    and 0.051), and a 5 cm shift of the scan moves each by under 0.3 of that (measured 0.19 and 0.009)."""
+    sparse branch puts them more than 0.001 apart and the fused descriptor more than 0.01 (measured 0.0012
+    and 0.057), and a 5 cm shift of the scan moves each by under 0.3 of that (measured 0.23 and 0.004)."""
     shifted = kitti[0].copy()
     shifted[:, :2] += 0.05
     batch = bundled.collate([bundled.network_inputs(bundled.prepare(scan), bundled.preprocess["seed"])
