@@ -5,7 +5,9 @@ is queried (its revisits of 00 are same-direction, reverse and lateral). Prints 
 verified poses (all queries and where top-1 is right, by revisit kind), the precision and recall of
 verification, and milliseconds per query for description + search, APR and registration.
 
-    .venv/bin/python benchmarks/pose.py --out /tmp/pose-bench [--frames 120] [--apr-steps 300] [--threads 1]
+    .venv/bin/python benchmarks/pose.py --out /tmp/pose-bench [--frames 120] [--apr-epochs 80] [--threads 1]
+
+The APR's own benchmark (held-out worlds, hku_1, confidence) is `benchmarks/apr.py`.
 """
 
 from __future__ import annotations
@@ -20,19 +22,15 @@ import torch
 
 from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
 from lidarplace.index.build import build_database
-from lidarplace.index.calibrate import Tolerance, calibrate_database, pose_errors
+from lidarplace.index.calibrate import Tolerance, calibrate_database
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.localise import database_encoder, locate_sequence
 from lidarplace.index.place_scans import keep_place_scans
 from lidarplace.index.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
+from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.scans.synthetic import KINDS, classify_revisits, simulate
-
-# an APR that trains in minutes on two CPU cores
-SMALL = {"points": 1024, "set_abstraction": ((256, 2.0, 16, (32, 32, 64)), (64, 4.0, 16, (64, 64, 128)),
-                                             (16, 8.0, 16, (128, 128, 256))),
-         "feature_dim": 128, "range_height": 32, "range_width": 256, "range_channels": (16, 32, 64, 128)}
 
 
 def _line(name: str, stats: dict) -> str:
@@ -50,12 +48,8 @@ def main() -> None:
     parser.add_argument("--sensor", default="hdl64")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--frames", type=int, default=120)
-    parser.add_argument("--apr-steps", type=int, default=0, help="APR training steps on the map (0: no APR)")
-    parser.add_argument("--apr-size", choices=("small", "default"), default="small",
-                        help="small: a CPU-sized APR (SMALL); default: AprConfig's sizes")
-    parser.add_argument("--rft", type=float, default=0.0, help="RFT share of the map left out per epoch (0: off)")
-    parser.add_argument("--spatial", type=int, nargs=2, default=(0, 0), metavar=("CELLS", "YAW_BINS"),
-                        help="STCLoc spatial regularisation: position grid cells per side and yaw bins (0 0: off)")
+    parser.add_argument("--apr-epochs", type=int, default=0,
+                        help="APR training epochs on session 00, validated on 01 (0: no APR)")
     parser.add_argument("--verify-top", type=int, default=3)
     parser.add_argument("--recalibrate", action="store_true", help="calibrate again even if the db has one")
     parser.add_argument("--threads", type=int, default=2)
@@ -78,16 +72,14 @@ def main() -> None:
     print(f"calibrated on session 01 ({time.perf_counter() - started:.0f} s): "
           f"{json.dumps(calibration.report)}")
     pose_model = None
-    if args.apr_steps:
-        from lidarplace.models.apr import AprConfig
+    if args.apr_epochs:
+        from lidarplace.models.apr_config import preset
         from lidarplace.models.apr_training import TrainingConfig, train_pose_model
 
         started = time.perf_counter()
-        model = AprConfig(sensor=args.sensor, spatial_cells=args.spatial[0], yaw_bins=args.spatial[1],
-                          **(SMALL if args.apr_size == "small" else {}))
-        pose_model = train_pose_model([out / "sim" / "00"], out / "apr",
-                                      TrainingConfig(steps=args.apr_steps, rft_ratio=args.rft, model=model))
-        print(f"APR trained on session 00, {args.apr_steps} steps ({time.perf_counter() - started:.0f} s)")
+        pose_model = train_pose_model([out / "sim" / "00"], out / "apr", TrainingConfig(
+            epochs=args.apr_epochs, model=preset("cpu", sensor=args.sensor)), validation=out / "sim" / "01")
+        print(f"APR trained on session 00, {args.apr_epochs} epochs ({time.perf_counter() - started:.0f} s)")
 
     query = open_sequence(out / "sim" / "02")
     with PlaceDatabase.open(db) as database:

@@ -20,7 +20,7 @@ def _pose_errors() -> tuple[type[Exception], ...]:
     from lidarplace.index.calibrate import CalibrationError
     from lidarplace.index.errors import DatabaseError
     from lidarplace.index.verify import VerificationError
-    from lidarplace.models.apr import AprError
+    from lidarplace.models.apr_config import AprError
     from lidarplace.models.encoder import EncoderError
 
     return AprError, DatabaseError, EncoderError, CalibrationError, VerificationError, *INPUT_ERRORS
@@ -92,11 +92,17 @@ def calibrate(
                            "descriptor_threshold": calibration.descriptor_threshold, **calibration.report}))
 
 
-def _pose_model_of(db: Path, pose_model: Path | None):
-    """The APR named on the command line, else the database's own, else None."""
+def _pose_model_of(database, pose_model: Path | None):
+    """The APR named on the command line (checked against the database's map), else the database's own, else
+    None."""
+    from lidarplace.index.localise import check_pose_model_fits
     from lidarplace.models.apr_training import database_pose_model, load_pose_model
 
-    return load_pose_model(pose_model) if pose_model is not None else database_pose_model(db)
+    if pose_model is None:
+        return database_pose_model(database.path)
+    model = load_pose_model(pose_model)
+    check_pose_model_fits(database, model)
+    return model
 
 
 def _check_verify_top(verify_top: int, top: int) -> None:
@@ -119,29 +125,64 @@ def locate_command(
     with _exit_on_bad_input():
         _check_verify_top(verify_top, top)
         points = read_scan(scan).points
-        model = _pose_model_of(db, pose_model)
         with PlaceDatabase.open(db) as database:
+            model = _pose_model_of(database, pose_model)
             located = locate(database, database_encoder(database), points, top, verify_top, pose_model=model)
     typer.echo(json.dumps(located_json(located), indent=2))
 
 
+def _progress_bars():
+    """A `progress(stage, done, total, stats)` for train_pose_model drawing one tqdm bar per stage."""
+    bars = {}
+
+    def progress(stage: str, done: int, total: int, stats: dict) -> None:
+        if stage not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[stage] = tqdm(total=total, desc=f"train-pose {stage}", unit="frame" if stage == "prepare" else
+                               "step", disable=None)
+        bar = bars[stage]
+        if done < bar.n:  # the next sequence's preparation
+            bar.reset(total)
+        bar.total, bar.n = total, done
+        shown = {"epoch": stats.get("epoch"), "loss": stats.get("loss")}
+        if "position_median_m" in stats:
+            shown.update(val_m=stats["position_median_m"], val_deg=stats["orientation_median_deg"])
+        bar.set_postfix({k: f"{v:.3f}" if isinstance(v, float) else v for k, v in shown.items() if v is not None},
+                        refresh=False)
+        bar.refresh()
+
+    return progress, bars
+
+
 def train_pose(
     sequences: list[Path] = typer.Option(..., help="Sequences of one map, with poses (repeatable)."),
-    out: Path = typer.Option(..., help="Checkpoint folder: model.safetensors and apr.json."),
-    steps: int = typer.Option(2000, min=1, help="Optimiser steps."),
-    batch_size: int = typer.Option(8, min=1, help="Scans per step."),
-    learning_rate: float = typer.Option(1e-3, help="Adam learning rate."),
+    out: Path = typer.Option(..., help="Checkpoint folder: model.safetensors, apr.json, validation.png and the "
+                                       "train state a rerun resumes from."),
+    validation: Path = typer.Option(None, help="A session of the same map, not trained on: picks the best epoch "
+                                               "and calibrates the confidence."),
+    preset: str = typer.Option("cpu", help="Model sizes: cpu (default, trains in minutes on 2 cores) or paper "
+                                           "(APR-BiCA's)."),
+    config: Path = typer.Option(None, help="JSON file of APR config fields that replace the preset's."),
+    sensor: str = typer.Option(None, help="Sensor profile of the range image (default: read from the data)."),
+    epochs: int = typer.Option(80, min=1, help="Passes over the map's frames."),
+    batch_size: int = typer.Option(16, min=2, help="Scans per step."),
+    learning_rate: float = typer.Option(3e-4, help="Peak Adam learning rate (cosine schedule)."),
+    weight_decay: float = typer.Option(0.0, help="Adam weight decay (the paper: 5e-4)."),
     augment: bool = typer.Option(True, help="SSDA augmentation (virtual sensor motion with the matching pose)."),
     rft: float = typer.Option(0.0, help="RFT: share of each trajectory left out, as one random run, per epoch "
                                         "(PELoc: 0.05)."),
-    sensor: str = typer.Option("hdl64", help="Sensor profile of the range image."),
-    config: Path = typer.Option(None, help="JSON file of APR config fields (sizes), e.g. a tiny model."),
+    max_minutes: float = typer.Option(0.0, help="Stop after the epoch that ends past this many minutes (0: none)."),
+    device: str = typer.Option("cpu", help="torch device: cpu or cuda."),
+    cache: Path = typer.Option(None, help="Folder of prepared frames (default DATA/cache/apr)."),
     seed: int = typer.Option(0, help="Random seed."),
     db: Path = typer.Option(None, help="Also attach the trained model to this database."),
 ) -> None:
     """Train an absolute pose regressor on one map (its poses normalised per map, stored in the checkpoint)."""
-    from lidarplace.models.apr import AprConfig
+    from lidarplace.models.apr_config import preset as apr_preset
     from lidarplace.models.apr_training import TrainingConfig, attach_to_database, train_pose_model
+    from lidarplace.scans.sensor_inference import infer_sensor
+    from lidarplace.scans.sequence import open_sequence
 
     with _exit_on_bad_input():
         fields = {}
@@ -150,23 +191,37 @@ def train_pose(
                 fields = json.loads(config.read_text())
             except json.JSONDecodeError as error:
                 raise UsageError(f"{config}: not JSON ({error})") from None
+        if sensor is None and "sensor" not in fields:
+            found = {str(path): infer_sensor(open_sequence(path)) for path in sequences}
+            if len(set(found.values())) > 1:
+                raise UsageError(f"the map's sequences come from different sensors ({found}); train one model "
+                                 "per sensor")
+            sensor = next(iter(found.values()))
         try:
-            model = AprConfig(**{"sensor": sensor, **fields})
+            model = apr_preset(preset, **fields, **({} if sensor is None else {"sensor": sensor}))
         except TypeError as error:
             raise UsageError(f"{config}: {error}; expected fields of AprConfig") from None
         if not learning_rate > 0:
             raise UsageError(f"--learning-rate must be positive, got {learning_rate}")
-        bar = tqdm(total=steps, desc="train-pose", unit="step", disable=None)
-        with bar:
-            def advance(step: int, total: int, loss: float) -> None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.3f}")
-
+        progress, bars = _progress_bars()
+        try:
             regressor = train_pose_model(sequences, out, TrainingConfig(
-                steps=steps, batch_size=batch_size, learning_rate=learning_rate, seed=seed, augment=augment,
-                rft_ratio=rft, model=model), advance)
-        attached = str(attach_to_database(out, db)) if db is not None else None
-    typer.echo(json.dumps({"out": str(out), "attached": attached, **regressor.info}))
+                epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay,
+                seed=seed, augment=augment, rft_ratio=rft, max_minutes=max_minutes, device=device, model=model),
+                validation, cache, progress)
+        finally:
+            for bar in bars.values():
+                bar.close()
+        attached = None
+        if db is not None:
+            from lidarplace.index.database import PlaceDatabase
+            from lidarplace.index.localise import check_pose_model_fits
+
+            with PlaceDatabase.open(db) as database:
+                check_pose_model_fits(database, regressor)
+            attached = str(attach_to_database(out, db))
+    info = {key: value for key, value in regressor.info.items() if key != "history"}
+    typer.echo(json.dumps({"out": str(out), "attached": attached, "sensor": model.sensor, **info}))
 
 
 def loops(
@@ -225,9 +280,9 @@ def evaluate_pose(
         if query.poses is None:
             raise UsageError(f"{sequence}: has no poses; the pose protocol needs ground truth")
         frames = list(range(0, len(query), every))
-        model = _pose_model_of(db, pose_model)
         bar, advance = _bar("evaluate-pose")
         with bar, PlaceDatabase.open(db) as database:
+            model = _pose_model_of(database, pose_model)
             located = locate_sequence(database, database_encoder(database), query, frames, advance, k=top,
                                       verify_top=verify_top, pose_model=model)
         estimates, top1 = estimates_from_located(located)

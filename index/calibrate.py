@@ -25,6 +25,7 @@ from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.localise import Located, database_encoder, locate_sequence
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.verify import Calibration, RegistrationConfig, Verification, verify
+from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import Sequence, open_sequence
 
 
@@ -40,15 +41,6 @@ class Tolerance:
     max_rotation_error: float = np.radians(5.0)
     positive_radius: float = 3.0  # metres (2-D), for retrieval
     negative_distance: float = 20.0  # metres (2-D), for the hard negatives
-
-
-def pose_errors(estimates: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Position (m) and rotation (rad) errors of (N, 4, 4) estimates against (N, 4, 4) ground truth."""
-    estimates, truth = np.asarray(estimates, np.float64), np.asarray(truth, np.float64)
-    position = np.linalg.norm(estimates[:, :3, 3] - truth[:, :3, 3], axis=1)
-    relative = np.einsum("nji,njk->nik", estimates[:, :3, :3], truth[:, :3, :3])
-    cosine = (np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0
-    return position, np.arccos(np.clip(cosine, -1.0, 1.0))
 
 
 def threshold_for_precision(scores: np.ndarray, labels: np.ndarray, target: float) -> tuple[float, float, float]:

@@ -362,6 +362,11 @@ class PlaceDatabase:
             raise PlaceError(f"{self.path}: no place with id {place_id}")
         return found[place_id]
 
+    def positions(self) -> np.ndarray:
+        """(M, 2) world x, y of the places that have a pose."""
+        rows = self._connection().execute("SELECT x, y FROM places WHERE x IS NOT NULL").fetchall()
+        return np.asarray(rows, np.float64).reshape(-1, 2)
+
     def sessions(self) -> list[str]:
         return [row[0] for row in self._connection().execute("SELECT DISTINCT session FROM places ORDER BY 1")]
 

@@ -2,14 +2,19 @@
 
 `locate` answers one scan; `locate_sequence` answers every frame of a sequence (what calibration and the
 pose evaluation run on). A pose model is any object with `predict(points) -> (world_T_query, confidence)`
-(`lidarplace.models.apr.PoseRegressor`); without one, a query that no candidate verifies has no pose.
+(`lidarplace.models.apr.PoseRegressor`). Where no retrieved place verifies and there is an APR pose, the places
+within `APR_SEARCH_RADIUS` of it are searched and the best of them registered from it; a query that nothing
+verifies gets the APR pose itself, and without a pose model no pose.
+
+`Located.pose_source` says where the pose came from: "verified" (registration against a retrieved place),
+"verified_near_apr" (registration against a place found near the APR pose), "apr" or "none".
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -22,9 +27,15 @@ from lidarplace.index.verify import Calibration, RegistrationConfig, Verificatio
 from lidarplace.models.encoder import Encoder, EncoderError, encoder_from_identity
 from lidarplace.scans.sequence import Sequence
 
+APR_SEARCH_RADIUS = 10.0  # metres around the APR position searched when no retrieved place verifies
+APR_SEEDED = 2  # places near the APR pose registered
+
 
 class PoseModel(Protocol):
-    def predict(self, points: np.ndarray) -> tuple[np.ndarray, float]: ...
+    calibrated: bool  # whether predict's confidence is a calibrated probability
+    place_hash: str | None  # config hash of the encoder whose descriptor predict can take, if any
+
+    def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]: ...
 
 
 @dataclass(frozen=True)
@@ -32,11 +43,28 @@ class Located:
     matches: list[Match]
     verification: Verification
     pose: np.ndarray | None  # world_T_query: from the best verified candidate, else the APR pose
-    pose_source: str  # "verified", "apr" or "none"
+    pose_source: str  # "verified", "verified_near_apr", "apr" or "none"
     confidence: float
     apr_pose: np.ndarray | None = None
     apr_confidence: float | None = None
+    apr_calibrated: bool = False
     seconds: dict = field(default_factory=dict)  # describe, search, registration, apr
+
+
+def check_pose_model_fits(database: PlaceDatabase, pose_model) -> None:
+    """Refuse an APR trained on another map: most of the database's places must lie within the map box its
+    pose normalisation was fitted on (the mean plus or minus the largest deviation, with 20% to spare)."""
+    positions = database.positions()
+    if not len(positions):
+        return
+    mean, scale = np.asarray(pose_model.normalisation.mean[:2]), pose_model.normalisation.scale
+    inside = np.all(np.abs(positions - mean) <= 1.2 * scale, axis=1).mean()
+    if inside < 0.5:
+        centre = np.median(positions, axis=0)
+        raise DatabaseError(
+            f"{database.path}: the pose model was trained on a map around ({mean[0]:.0f}, {mean[1]:.0f}) within "
+            f"{scale:.0f} m, but {1 - inside:.0%} of the database's places lie outside it (around ({centre[0]:.0f}, "
+            f"{centre[1]:.0f})); expected the pose model trained for this database's map")
 
 
 def database_encoder(database: PlaceDatabase) -> Encoder:
@@ -66,20 +94,40 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
     apr_pose, apr_confidence, prior_yaws = None, None, None
     if pose_model is not None:
         start = time.perf_counter()
-        apr_pose, apr_confidence = pose_model.predict(points)
+        # the database's encoder made the place descriptor the pose model takes: no need to compute it again
+        place = description.vector if pose_model.place_hash == encoder.config_hash else None
+        apr_pose, apr_confidence = pose_model.predict(points, place)
         seconds["apr"] = time.perf_counter() - start
         prior_yaws = [_relative_yaw(match, apr_pose) for match in matches[:verify_top]]
     start = time.perf_counter()
     verification = verify(points, matches[:verify_top], scans, calibration, config, prior_yaws)
     seconds["registration"] = time.perf_counter() - start
-    best = verification.best
+    best, source = verification.best, "verified"
+    if best is None and apr_pose is not None and verify_top > 0:
+        start = time.perf_counter()
+        near = _near_apr(database, encoder, description, apr_pose, where, {m.id for m in matches[:verify_top]})
+        seeded = verify(points, near, scans, calibration, config, [_relative_yaw(m, apr_pose) for m in near])
+        seconds["registration_near_apr"] = time.perf_counter() - start
+        verification = replace(verification, candidates=verification.candidates + seeded.candidates,
+                               seeded=len(seeded.candidates))
+        best, source = seeded.best, "verified_near_apr"
     if best is not None and best.world_T_query is not None:
-        pose, source, confidence = best.world_T_query, "verified", best.confidence
+        pose, confidence = best.world_T_query, best.confidence
     elif apr_pose is not None:
         pose, source, confidence = apr_pose, "apr", float(apr_confidence)
     else:
         pose, source, confidence = None, "none", 0.0
-    return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence, seconds)
+    return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence,
+                   pose_model is not None and pose_model.calibrated, seconds)
+
+
+def _near_apr(database: PlaceDatabase, encoder: Encoder, description, apr_pose: np.ndarray,
+              where: PlaceFilter | None, registered: set[int]) -> list[Match]:
+    """The best-ranked places within APR_SEARCH_RADIUS of the APR position not registered yet."""
+    around = replace(where or PlaceFilter(), near=(float(apr_pose[0, 3]), float(apr_pose[1, 3])),
+                     radius=APR_SEARCH_RADIUS)
+    found = database.search_descriptions(encoder, [description], k=APR_SEEDED + len(registered), where=around)[0]
+    return [match for match in found if match.id not in registered][:APR_SEEDED]
 
 
 def _relative_yaw(match: Match, world_T_query: np.ndarray) -> float | None:
@@ -113,6 +161,7 @@ def located_json(located: Located) -> dict:
         return None if pose is None else np.round(pose, 6).tolist()
 
     candidates = {c.match.id: c for c in located.verification.candidates}
+    near_apr = located.verification.candidates[len(located.verification.candidates) - located.verification.seeded:]
     places = []
     for rank, match in enumerate(located.matches, 1):
         entry = {"rank": rank, "id": match.id, "session": match.place.session, "frame": match.place.frame,
@@ -127,8 +176,14 @@ def located_json(located: Located) -> dict:
                 "inlier_rmse_m": round(registration.inlier_rmse, 4), "confidence": round(candidate.confidence, 4),
                 "verified": candidate.verified, "world_T_query": pose_list(candidate.world_T_query)}
         places.append(entry)
+    places += [{"rank": None, "id": c.match.id, "session": c.match.place.session, "frame": c.match.place.frame,
+                "near_apr": True, "distance": round(c.match.distance, 6), "pose": pose_list(c.match.place.pose),
+                "verification": {"confidence": round(c.confidence, 4), "verified": c.verified,
+                                 "fitness": round(c.registration.fitness, 4),
+                                 "world_T_query": pose_list(c.world_T_query)}} for c in near_apr]
     return {"places": places, "pose": pose_list(located.pose), "pose_source": located.pose_source,
             "confidence": round(located.confidence, 4), "calibrated": located.verification.calibrated,
             "apr": None if located.apr_pose is None else
-            {"pose": pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4)},
+            {"pose": pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4),
+             "calibrated": located.apr_calibrated},
             "seconds": {key: round(value, 4) for key, value in located.seconds.items()}}

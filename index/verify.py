@@ -197,6 +197,7 @@ class Candidate:
 class Verification:
     candidates: list[Candidate]
     calibrated: bool
+    seeded: int = 0  # the last `seeded` candidates are places found near the APR pose, not retrieved ones
 
     @property
     def best(self) -> Candidate | None:

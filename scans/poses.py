@@ -154,3 +154,12 @@ def read_pose_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | Non
     times = numbers(time_name) if time_name else None
     files = [row[column["file"]].strip() for row in table] if "file" in column else None
     return check_poses(poses, str(path)), times, files
+
+
+def pose_errors(estimates: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position (m) and rotation (rad) errors of (N, 4, 4) estimates against (N, 4, 4) ground truth."""
+    estimates, truth = np.asarray(estimates, np.float64), np.asarray(truth, np.float64)
+    position = np.linalg.norm(estimates[:, :3, 3] - truth[:, :3, 3], axis=1)
+    relative = np.einsum("nji,njk->nik", estimates[:, :3, :3], truth[:, :3, :3])
+    cosine = (np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0
+    return position, np.arccos(np.clip(cosine, -1.0, 1.0))

@@ -1,5 +1,7 @@
 """The embedded demo: on a data directory that never held a database, a `demo` database from a small
-simulated urban session, so that a first query works, with a verified pose (the place scans are kept).
+simulated urban session, so that a first query works, with a verified pose (the place scans are kept) and an
+APR pose (the bundled pose model `models/weights/apr-demo`, trained on this very session with the command in
+docs/pose.md, since training it at first start would take minutes).
 Session 00 is stored; session 01 drives through the same streets and its scans make good queries
 (DATA/sequences/demo/01/velodyne/*.bin)."""
 
@@ -9,12 +11,15 @@ import logging
 
 from lidarplace.index.build import build_database
 from lidarplace.index.place_scans import keep_place_scans
+from lidarplace.models.apr_training import attach_to_database
 from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder
+from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.synthetic import simulate
 from lidarplace.service.settings import Settings
 
 DEMO = "demo"
 WORLD, SEED, SESSIONS, FRAMES, SENSOR = "urban", 7, 2, 10, "hdl64"
+POSE_MODEL = BUNDLED / "apr-demo"
 
 log = logging.getLogger("lidarplace.service")
 
@@ -30,3 +35,4 @@ def create_demo(settings: Settings) -> None:
     simulate(WORLD, SEED, SESSIONS, FRAMES, SENSOR, sequences, progress=False)
     build_database(sequences / "00", settings.databases_dir / DEMO, get_encoder(DEFAULT_ENCODER), session="00")
     keep_place_scans(settings.databases_dir / DEMO, sequences / "00", session="00")  # for verified poses
+    attach_to_database(POSE_MODEL, settings.databases_dir / DEMO)

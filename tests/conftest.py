@@ -6,6 +6,14 @@ import pytest
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
 
+# APR config fields of a network that trains a step in milliseconds (coordinates / 80 m: radii 4 and 8 m)
+TINY_APR = {"points": 128, "sample_voxel": 0.0, "set_abstraction": [[32, 0.05, 8, [16]], [8, 0.1, 8, [32]],
+                                                                    [8, None, None, [32]]],
+            "feature_dim": 32, "range_height": 16, "range_width": 64, "range_channels": [8, 16], "range_blocks": [1, 1],
+            "range_points": 1000, "attention_heads": 2, "cross_attention_heads": 2, "head_hidden": 16,
+            "place_encoder": "", "scene_coordinates": True}
+
+
 def rotate_yaw(points: np.ndarray, yaw: float) -> np.ndarray:
     """A copy of an (N, 3+) cloud turned by `yaw` radians about z (intensity and other columns kept)."""
     c, s = np.cos(yaw), np.sin(yaw)

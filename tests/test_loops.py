@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_APR
 from typer.testing import CliRunner
 
 from lidarplace.clients.cli import app
@@ -16,11 +17,12 @@ from lidarplace.index.calibrate import (
     Tolerance,
     calibrate_database,
     fit_calibration,
-    pose_errors,
 )
+from lidarplace.index.localise import database_encoder
 from lidarplace.index.place_scans import keep_place_scans
 from lidarplace.index.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
+from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import open_sequence, write_sequence
 from lidarplace.scans.synthetic import simulate
 
@@ -100,12 +102,10 @@ def test_loops_and_calibration_refuse_bad_input(world, tmp_path):
 
 def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     root, _ = world
-    tiny = {"points": 128, "set_abstraction": [[32, 4.0, 8, [16]], [8, 8.0, 8, [32]]], "feature_dim": 32,
-            "range_height": 16, "range_width": 64, "range_channels": [8, 16], "attention_heads": 2, "head_hidden": 16}
-    (tmp_path / "tiny.json").write_text(json.dumps(tiny))
+    (tmp_path / "tiny.json").write_text(json.dumps(TINY_APR))
     result = runner.invoke(app, ["train-pose", "--sequences", str(root / "sim" / "00"), "--out", str(tmp_path / "apr"),
-                                 "--steps", "2", "--batch-size", "2", "--sensor", "hdl32",
-                                 "--config", str(tmp_path / "tiny.json")])
+                                 "--epochs", "1", "--batch-size", "8", "--cache", str(tmp_path / "cache"),
+                                 "--validation", str(root / "sim" / "01"), "--config", str(tmp_path / "tiny.json")])
     assert result.exit_code == 0, result.output
     query = open_sequence(root / "sim" / "01")
     result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--top", "3",
@@ -118,6 +118,45 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     verified = [p["verification"]["confidence"] for p in answer["places"] if p["verification"]["verified"]]
     assert answer["confidence"] == pytest.approx(max(verified), abs=1e-4)
     assert np.array(answer["apr"]["pose"]).shape == (4, 4) and 0 <= answer["apr"]["confidence"] <= 1
+    assert answer["apr"]["calibrated"]
+    assert json.loads((tmp_path / "apr" / "apr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
+
+
+def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
+    root, _ = world
+    map_poses = open_sequence(root / "sim" / "00").poses.copy()
+    map_poses[:, 0, 3] += 5000.0  # the same drive, 5 km away
+    write_sequence(tmp_path / "far", [scan.points for scan in open_sequence(root / "sim" / "00")][:8],
+                   map_poses[:8], np.arange(8) * 0.1)
+    (tmp_path / "tiny.json").write_text(json.dumps(TINY_APR))
+    result = runner.invoke(app, ["train-pose", "--sequences", str(tmp_path / "far"), "--out", str(tmp_path / "apr"),
+                                 "--epochs", "1", "--batch-size", "4", "--cache", str(tmp_path / "cache"),
+                                 "--sensor", "hdl32", "--config", str(tmp_path / "tiny.json")])
+    assert result.exit_code == 0, result.output
+    query = open_sequence(root / "sim" / "01").frames[4]
+    result = runner.invoke(app, ["locate", str(query), "--db", str(root / "db"), "--pose-model", str(tmp_path / "apr")])
+    assert result.exit_code == 2 and "trained on a map around (5" in result.output and "places lie outside" in \
+        result.output
+
+
+def test_places_near_the_apr_pose_are_the_ones_within_its_radius(world):
+    from lidarplace.index.database import PlaceDatabase
+    from lidarplace.index.localise import APR_SEARCH_RADIUS, _near_apr
+
+    root, _ = world
+    query = open_sequence(root / "sim" / "01")
+    with PlaceDatabase.open(root / "db") as database:
+        encoder = database_encoder(database)
+        description = encoder.describe(query.read(10).points)
+        near = _near_apr(database, encoder, description, query.poses[10], None, set())
+        assert len(near) == 2
+        for match in near:
+            assert np.linalg.norm(match.place.pose[:2, 3] - query.poses[10][:2, 3]) <= APR_SEARCH_RADIUS
+        again = _near_apr(database, encoder, description, query.poses[10], None, {near[0].id})
+        assert near[0].id not in {m.id for m in again}  # a place registered already is not registered again
+        far = query.poses[10].copy()
+        far[0, 3] += 1000.0
+        assert _near_apr(database, encoder, description, far, None, set()) == []
 
 
 def test_evaluate_pose_reports_verified_errors(world, tmp_path):

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import TINY_APR
 from fastapi.testclient import TestClient
 from test_service_support import street_scan, write_street
 
@@ -382,7 +383,7 @@ def test_learned_encoder_database_needs_no_service_change(service, tmp_path):
 
 
 def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp_path):
-    from lidarplace.models.apr import AprConfig
+    from lidarplace.models.apr_config import AprConfig
     from lidarplace.models.apr_training import DATABASE_FOLDER, TrainingConfig, attach_to_database, train_pose_model
     from lidarplace.scans.io import read_scan
     from lidarplace.scans.sequence import write_sequence
@@ -395,13 +396,18 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     poses[:, 0, 3] = frames
     write_sequence(tmp_path / "map", [read_scan(real_data / f"kitti00/{f:06d}.bin").points for f in frames], poses,
                    np.arange(4) * 0.1)
-    tiny = AprConfig(points=128, set_abstraction=((32, 4.0, 8, (16,)), (8, 8.0, 8, (32,))), feature_dim=32,
-                     range_height=16, range_width=64, range_channels=(8, 16), attention_heads=2, head_hidden=16)
-    train_pose_model([tmp_path / "map"], tmp_path / "apr", TrainingConfig(steps=2, batch_size=2, model=tiny))
+    train_pose_model([tmp_path / "map"], tmp_path / "apr", TrainingConfig(epochs=1, batch_size=2,
+                                                                          model=AprConfig(**TINY_APR)),
+                     cache_dir=tmp_path / "cache")
     attach_to_database(tmp_path / "apr", filled.data / "databases" / "k")
     result = filled.post("/v1/databases/k/query", content=body).json()
     apr = result["pose_estimates"]["apr"]
-    assert apr is not None and apr["method"] == "absolute pose regression" and 0 < apr["confidence"] <= 1
+    assert apr is not None and 0 < apr["confidence"] <= 1
+    assert apr["method"] == "absolute pose regression, uncalibrated (head agreement)"  # no validation session
+    narrow = read_scan(real_data / "kitti00/000094.bin").points
+    narrow = narrow[np.abs(np.arctan2(narrow[:, 1], narrow[:, 0])) < np.radians(30)]  # a 60-degree field of view
+    refused = filled.post("/v1/databases/k/query", content=narrow.tobytes())
+    assert_error(refused, 400, "malformed_scan", "pose model's sensor (hdl64)", "azimuth")
     assert np.allclose(np.asarray(apr["pose"])[:3, :3] @ np.asarray(apr["pose"])[:3, :3].T, np.eye(3), atol=1e-5)
     assert result["timings_ms"]["apr"] > 0 and result["pose_estimates"]["verified"] is None
     assert POSE_MODEL_FOLDER == DATABASE_FOLDER

@@ -45,6 +45,9 @@ def test_documented_examples_query_the_demo(tmp_path):
             truth = np.loadtxt(tmp_path / "var/sequences/demo/01/poses.txt")[5].reshape(3, 4)
             verified = np.asarray(result["pose_estimates"]["verified"]["pose"])
             assert np.linalg.norm(verified[:3, 3] - truth[:, 3]) < 0.5
+            apr = result["pose_estimates"]["apr"]  # the bundled demo pose model
+            assert apr["method"] == "absolute pose regression, calibrated"
+            assert np.linalg.norm(np.asarray(apr["pose"])[:3, 3] - truth[:, 3]) < 3.0
 
         for python in documented("python"):
             printed = subprocess.run([sys.executable, "-c", python.replace("http://127.0.0.1:8000", server.url)],
@@ -59,9 +62,10 @@ def test_documented_examples_query_the_demo(tmp_path):
         assert cli.returncode == 0, cli.stderr
         assert len(json.loads(cli.stdout)["matches"]) == 2
 
-        async def async_query():
+        async def async_query():  # the demo's own scans: its pose model refuses scans of another sensor
             async with AsyncLidarplaceClient(server.url) as client:
-                queries = [client.query("demo", street_scan(seed), verify_top=0) for seed in range(4)]
+                queries = [client.query("demo", tmp_path / f"var/sequences/demo/01/velodyne/{frame:06d}.bin",
+                                        verify_top=0) for frame in range(4)]
                 return await asyncio.gather(*queries)
 
         assert all(len(r.matches) == 5 for r in asyncio.run(async_query()))

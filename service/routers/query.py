@@ -14,8 +14,9 @@ from lidarplace.index import DatabaseError, PlaceFilter
 from lidarplace.index.localise import locate
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.verify import VerificationError
+from lidarplace.models.apr_config import AprError
 from lidarplace.service.auth import require_read
-from lidarplace.service.errors import Conflict, Unprocessable
+from lidarplace.service.errors import Conflict, MalformedScan, Unprocessable
 from lidarplace.service.routers.common import databases_of, pose_list, settings_of
 from lidarplace.service.routers.places import SCAN_BODY
 from lidarplace.service.scans import decode_body, scan_format
@@ -77,6 +78,8 @@ def _verified(located) -> PoseEstimate | None:
     if best is None or best.world_T_query is None:
         return None
     method = "registration, calibrated" if located.verification.calibrated else "registration, uncalibrated fitness"
+    if located.pose_source == "verified_near_apr":
+        method = f"{method}, against a place near the APR pose"
     return PoseEstimate(pose=pose_list(best.world_T_query), confidence=best.confidence, method=method,
                         reference_id=best.match.id)
 
@@ -85,7 +88,8 @@ def _apr(located) -> PoseEstimate | None:
     if located.apr_pose is None:
         return None
     return PoseEstimate(pose=pose_list(located.apr_pose), confidence=located.apr_confidence,
-                        method="absolute pose regression")
+                        method="absolute pose regression, calibrated" if located.apr_calibrated else
+                        "absolute pose regression, uncalibrated (head agreement)")
 
 
 def _verification(candidate) -> Verification | None:
@@ -116,6 +120,8 @@ def _answer(name, database, encoder, body, chosen, settings, top_n, where, verif
         except (DatabaseError, VerificationError) as error:
             raise Conflict(f"cannot verify the top places of database {name!r}: {error}; pass verify_top=0 "
                            "for places without a pose") from None
+        except AprError as error:
+            raise MalformedScan(f"database {name!r}'s pose model cannot use this scan: {error}") from None
         lap()
         seconds = located.seconds
         timings.update(encode=1e3 * seconds["describe"], search=1e3 * seconds["search"],

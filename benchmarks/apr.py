@@ -1,0 +1,195 @@
+"""Absolute pose regression on held-out maps: train on session 00, choose the epoch and fit the confidence on 01,
+measure on every frame of 02; and on the real hku_1 run against ScanContext plus registration.
+
+Per world: training wall time and epochs, median and 90th-percentile position (m) and orientation (deg) errors
+of the fused head on session 02, the share within 2 m and 5 deg, the calibrated confidence checked there (of
+the answers with confidence >= 0.9, how many are within 2 m and 5 deg), milliseconds per query, and a
+reliability plot (`reliability.png`) and the validation curve (`validation.png`) in the run folder. A run
+folder that holds a finished or interrupted training is resumed, not trained again.
+
+`--hku`: hku_1's frames before its revisits (the first 274) train the model and its last 40 frames (the
+revisits) are measured; no validation session exists there, so the last epoch is kept and the confidence is
+not calibrated. Beside it, the same 40 frames located against a ScanContext database of the training frames,
+each registered against its top 3 places (voxels 0.4, 0.2, 0.1 m, 8 yaw hypotheses; the pose of the fittest
+registration, verified or not).
+
+    .venv/bin/python benchmarks/apr.py --worlds var/apr/urban-9101 var/apr/campus-9102 --out var/apr/bench \\
+        --minutes 25 --epochs 150 [--hku] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lidarplace.models.apr_config import preset
+from lidarplace.models.apr_training import TrainingConfig, train_pose_model
+from lidarplace.scans.poses import pose_errors
+from lidarplace.scans.sensor_inference import infer_sensor
+from lidarplace.scans.sequence import open_sequence, write_sequence
+
+HKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "hku_1"
+HKU_TEST = 40
+
+
+def errors_of(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    position, rotation = pose_errors(poses, truth)
+    return position, np.degrees(rotation)
+
+
+def summary(position: np.ndarray, orientation: np.ndarray) -> dict:
+    return {"position_median_m": float(np.median(position)), "position_p90_m": float(np.percentile(position, 90)),
+            "orientation_median_deg": float(np.median(orientation)),
+            "orientation_p90_deg": float(np.percentile(orientation, 90)),
+            "within_2m_5deg": float(np.mean((position <= 2.0) & (orientation <= 5.0)))}
+
+
+def plot_reliability(confidence: np.ndarray, right: np.ndarray, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    edges = np.linspace(0.0, 1.0, 11)
+    bins = np.clip(np.digitize(confidence, edges) - 1, 0, 9)
+    centres, shares, counts = [], [], []
+    for b in range(10):
+        chosen = bins == b
+        if chosen.any():
+            centres.append(confidence[chosen].mean())
+            shares.append(right[chosen].mean())
+            counts.append(int(chosen.sum()))
+    figure, axis = plt.subplots(figsize=(5, 5))
+    axis.plot([0, 1], [0, 1], "--", color="grey", label="perfectly calibrated")
+    axis.plot(centres, shares, "o-", label="APR confidence")
+    for x, y, n in zip(centres, shares, counts, strict=True):
+        axis.annotate(str(n), (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7)
+    axis.set_xlabel("confidence (mean of the bin)")
+    axis.set_ylabel("share within 2 m and 5 deg")
+    axis.set_title(title, fontsize=9)
+    axis.set_xlim(0, 1)
+    axis.set_ylim(0, 1.02)
+    axis.legend(loc="upper left", fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray]:
+    poses, confidence, seconds = [], [], []
+    for frame in range(len(sequence)):
+        points = sequence.read(frame).points
+        start = time.perf_counter()
+        pose, value = regressor.predict(points)
+        seconds.append(time.perf_counter() - start)
+        poses.append(pose)
+        confidence.append(value)
+    position, orientation = errors_of(np.stack(poses), sequence.poses)
+    result = {**summary(position, orientation), "frames": len(sequence),
+              "ms_per_query": 1e3 * float(np.median(seconds))}
+    return result, np.asarray(confidence), (position <= 2.0) & (orientation <= 5.0)
+
+
+def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
+    sensor = infer_sensor(open_sequence(maps[0]))
+    config = TrainingConfig(epochs=args.epochs, max_minutes=args.minutes, model=preset(args.preset, sensor=sensor))
+    started = time.perf_counter()
+    regressor = train_pose_model(maps, out, config, validation, args.cache)
+    return regressor, sensor, time.perf_counter() - started
+
+
+def world_row(world: Path, args) -> dict:
+    out = args.out / world.name
+    regressor, sensor, wall = train(
+        [world / "00"], world / "01", out, args)
+    result, confidence, right = measure(regressor, open_sequence(world / "02"))
+    confident = confidence >= 0.9
+    plot_reliability(confidence, right, out / "reliability.png", f"{world.name}, session 02")
+    return {"world": world.name, "sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
+            "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"],
+            "this_run_minutes": wall / 60, **result, "confident": int(confident.sum()),
+            "confident_within": float(right[confident].mean()) if confident.any() else None}
+
+
+def hku_rows(args) -> list[dict]:
+    source = open_sequence(HKU)
+    split = len(source) - HKU_TEST
+    folders = {}
+    for name, frames in (("train", range(split)), ("test", range(split, len(source)))):
+        folder = args.out / "hku_1" / name
+        folders[name] = folder
+        if not (folder / "poses.txt").is_file():
+            write_sequence(folder, [source.read(i).points for i in frames], source.poses[list(frames)],
+                           source.times[list(frames)])
+        (folder / "world.json").write_text(json.dumps({"sensor": "livox-avia"}))
+    test = open_sequence(folders["test"])
+    regressor, sensor, wall = train([folders["train"]], None, args.out / "hku_1" / "apr", args)
+    result, _, _ = measure(regressor, test)
+    rows = [{"world": "hku_1 APR", "sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
+             "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"], **result}]
+
+    from lidarplace.index.build import build_database
+    from lidarplace.index.database import PlaceDatabase
+    from lidarplace.index.localise import locate
+    from lidarplace.index.place_scans import keep_place_scans
+    from lidarplace.index.verify import RegistrationConfig
+    from lidarplace.models.scancontext import ScanContext
+
+    db = args.out / "hku_1" / "scancontext"
+    if not db.exists():
+        build_database(folders["train"], db, ScanContext())
+        keep_place_scans(db, folders["train"], voxel_size=0.1)
+    registration = RegistrationConfig(voxel_sizes=(0.4, 0.2, 0.1), yaw_hypotheses=8)  # as docs/pose.md for hku_1
+    poses, seconds = [], []
+    with PlaceDatabase.open(db) as database:
+        for frame in range(len(test)):
+            start = time.perf_counter()
+            answer = locate(database, ScanContext(), test.read(frame).points, k=5, verify_top=3,
+                            config=registration)
+            seconds.append(time.perf_counter() - start)
+            fittest = max(answer.verification.candidates, key=lambda c: c.registration.fitness)
+            poses.append(fittest.world_T_query)
+    position, orientation = errors_of(np.stack(poses), test.poses)
+    rows.append({"world": "hku_1 ScanContext + registration", "sensor": "livox-avia",
+                 **summary(position, orientation), "frames": len(test),
+                 "ms_per_query": 1e3 * float(np.median(seconds))})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--worlds", type=Path, nargs="*", default=[], help="`lidarplace simulate` outputs, 3 sessions")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--cache", type=Path, default=None, help="prepared frames (default DATA/cache/apr)")
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--epochs", type=int, default=150)
+    parser.add_argument("--minutes", type=float, default=60.0, help="training wall-time budget per map")
+    parser.add_argument("--hku", action="store_true")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rows = [world_row(world, args) for world in args.worlds]
+    if args.hku:
+        rows += hku_rows(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "apr_benchmark.json").write_text(json.dumps(rows, indent=2))
+    print(f"{'map':<34} {'train min':>9} {'epochs':>7} {'pos med':>8} {'pos p90':>8} {'ori med':>8} {'ori p90':>8} "
+          f"{'<=2m5d':>7} {'conf>=.9':>9} {'ms':>6}")
+    for row in rows:
+        confident = "" if row.get("confident") is None else \
+            f"{row['confident']}:{row['confident_within']:.2f}" if row["confident"] else "0"
+        train_minutes = f"{row['training_minutes']:.1f}" if "training_minutes" in row else ""
+        epochs = f"{row['best_epoch']}/{row['epochs']}" if "epochs" in row else ""
+        print(f"{row['world']:<34} {train_minutes:>9} {epochs:>7} {row['position_median_m']:8.2f} "
+              f"{row['position_p90_m']:8.2f} {row['orientation_median_deg']:8.2f} {row['orientation_p90_deg']:8.2f} "
+              f"{row['within_2m_5deg']:7.2f} {confident:>9} {row['ms_per_query']:6.1f}")
+    print(f"table: {args.out / 'apr_benchmark.json'}")
+
+
+if __name__ == "__main__":
+    main()
