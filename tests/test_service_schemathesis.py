@@ -21,9 +21,11 @@ def test_no_generated_request_gets_a_5xx(tmp_path):
         buffer = io.BytesIO()
         np.save(buffer, street_scan(0, 500))
         headers = {"x-api-key": key}
-        assert httpx.post(f"{server.url}/v1/databases", json={"name": "k"}, headers=headers).status_code == 201
+        # the first place loads the encoder's weights: seconds when other work shares the cores (httpx waits 5 s)
+        assert httpx.post(f"{server.url}/v1/databases", json={"name": "k"}, headers=headers,
+                          timeout=60).status_code == 201
         assert httpx.post(f"{server.url}/v1/databases/k/places", params={"session": "s", "frame": 0},
-                          content=buffer.getvalue(), headers=headers).status_code == 201
+                          content=buffer.getvalue(), headers=headers, timeout=60).status_code == 201
         schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json")
         operations = [result.ok() for result in schema.get_all_operations()]
         assert len(operations) >= 15
