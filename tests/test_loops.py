@@ -137,6 +137,12 @@ def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
     result = runner.invoke(app, ["locate", str(query), "--db", str(root / "db"), "--pose-model", str(tmp_path / "apr")])
     assert result.exit_code == 2 and "trained on a map around (5" in result.output and "places lie outside" in \
         result.output
+    result = runner.invoke(app, ["train-pose", "--sequences", str(tmp_path / "far"), "--out", str(tmp_path / "apr"),
+                                 "--epochs", "1", "--batch-size", "4", "--cache", str(tmp_path / "cache"),
+                                 "--sensor", "hdl32", "--config", str(tmp_path / "tiny.json"),
+                                 "--db", str(root / "db")])
+    assert result.exit_code == 2 and "trained on a map around (5" in result.output  # the run was there: resumed
+    assert not (root / "db" / "pose_model").exists()  # nothing attached
 
 
 def test_places_near_the_apr_pose_are_the_ones_within_its_radius(world):
