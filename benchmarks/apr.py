@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from lidarplace.models.apr_config import preset
-from lidarplace.models.apr_training import TrainingConfig, train_pose_model
+from lidarplace.models.apr_training import TrainingConfig, error_summary, train_pose_model
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
@@ -37,16 +37,11 @@ HKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "hku_1"
 HKU_TEST = 40
 
 
-def errors_of(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def summary(poses: np.ndarray, truth: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The error summary of poses against the truth, with the share within 2 m and 5 deg, and which are."""
     position, rotation = pose_errors(poses, truth)
-    return position, np.degrees(rotation)
-
-
-def summary(position: np.ndarray, orientation: np.ndarray) -> dict:
-    return {"position_median_m": float(np.median(position)), "position_p90_m": float(np.percentile(position, 90)),
-            "orientation_median_deg": float(np.median(orientation)),
-            "orientation_p90_deg": float(np.percentile(orientation, 90)),
-            "within_2m_5deg": float(np.mean((position <= 2.0) & (orientation <= 5.0)))}
+    right = (position <= 2.0) & (np.degrees(rotation) <= 5.0)
+    return {**error_summary(position, np.degrees(rotation)), "within_2m_5deg": float(right.mean())}, right
 
 
 def plot_reliability(confidence: np.ndarray, right: np.ndarray, path: Path, title: str) -> None:
@@ -89,10 +84,9 @@ def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray]:
         seconds.append(time.perf_counter() - start)
         poses.append(pose)
         confidence.append(value)
-    position, orientation = errors_of(np.stack(poses), sequence.poses)
-    result = {**summary(position, orientation), "frames": len(sequence),
-              "ms_per_query": 1e3 * float(np.median(seconds))}
-    return result, np.asarray(confidence), (position <= 2.0) & (orientation <= 5.0)
+    errors, right = summary(np.stack(poses), sequence.poses)
+    result = {**errors, "frames": len(sequence), "ms_per_query": 1e3 * float(np.median(seconds))}
+    return result, np.asarray(confidence), right
 
 
 def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
@@ -105,8 +99,7 @@ def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
 
 def world_row(world: Path, args) -> dict:
     out = args.out / world.name
-    regressor, sensor, wall = train(
-        [world / "00"], world / "01", out, args)
+    regressor, sensor, wall = train([world / "00"], world / "01", out, args)
     result, confidence, right = measure(regressor, open_sequence(world / "02"))
     confident = confidence >= 0.9
     plot_reliability(confidence, right, out / "reliability.png", f"{world.name}, session 02")
@@ -128,7 +121,7 @@ def hku_rows(args) -> list[dict]:
                            source.times[list(frames)])
         (folder / "world.json").write_text(json.dumps({"sensor": "livox-avia"}))
     test = open_sequence(folders["test"])
-    regressor, sensor, wall = train([folders["train"]], None, args.out / "hku_1" / "apr", args)
+    regressor, sensor, _ = train([folders["train"]], None, args.out / "hku_1" / "apr", args)
     result, _, _ = measure(regressor, test)
     rows = [{"world": "hku_1 APR", "sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
              "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"], **result}]
@@ -154,9 +147,8 @@ def hku_rows(args) -> list[dict]:
             seconds.append(time.perf_counter() - start)
             fittest = max(answer.verification.candidates, key=lambda c: c.registration.fitness)
             poses.append(fittest.world_T_query)
-    position, orientation = errors_of(np.stack(poses), test.poses)
     rows.append({"world": "hku_1 ScanContext + registration", "sensor": "livox-avia",
-                 **summary(position, orientation), "frames": len(test),
+                 **summary(np.stack(poses), test.poses)[0], "frames": len(test),
                  "ms_per_query": 1e3 * float(np.median(seconds))})
     return rows
 

@@ -94,8 +94,9 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
     apr_pose, apr_confidence, prior_yaws = None, None, None
     if pose_model is not None:
         start = time.perf_counter()
-        # the database's encoder made the place descriptor the pose model takes: no need to compute it again
-        place = description.vector if pose_model.place_hash == encoder.config_hash else None
+        # the database's encoder (checked against its manifest by the search) made the place descriptor the pose
+        # model takes: no need to compute it again
+        place = description.vector if pose_model.place_hash == database.manifest["encoder"]["config_hash"] else None
         apr_pose, apr_confidence = pose_model.predict(points, place)
         seconds["apr"] = time.perf_counter() - start
         prior_yaws = [_relative_yaw(match, apr_pose) for match in matches[:verify_top]]
@@ -155,35 +156,35 @@ def locate_sequence(database: PlaceDatabase, encoder: Encoder, sequence: Sequenc
     return located
 
 
-def located_json(located: Located) -> dict:
-    """What `lidarplace locate` prints: places, verified poses with confidences, the chosen pose."""
-    def pose_list(pose):
-        return None if pose is None else np.round(pose, 6).tolist()
+def _pose_list(pose):
+    return None if pose is None else np.round(pose, 6).tolist()
 
+
+def _place_json(rank: int | None, match: Match, candidate) -> dict:
+    """A place of `located_json`, with its registration where it was registered."""
+    entry = {"rank": rank, "id": match.id, "session": match.place.session, "frame": match.place.frame,
+             "distance": round(match.distance, 6), "pose": _pose_list(match.place.pose)}
+    if candidate is not None:
+        registration = candidate.registration
+        entry["verification"] = {
+            "place_T_query": _pose_list(registration.place_T_query),
+            "yaw_deg": round(float(np.degrees(registration.yaw)), 3),
+            "translation_m": round(registration.translation, 4), "fitness": round(registration.fitness, 4),
+            "inlier_rmse_m": round(registration.inlier_rmse, 4), "confidence": round(candidate.confidence, 4),
+            "verified": candidate.verified, "world_T_query": _pose_list(candidate.world_T_query)}
+    return entry
+
+
+def located_json(located: Located) -> dict:
+    """What `lidarplace locate` prints: places (those found near the APR pose marked `near_apr`), verified
+    poses with confidences, the chosen pose."""
     candidates = {c.match.id: c for c in located.verification.candidates}
     near_apr = located.verification.candidates[len(located.verification.candidates) - located.verification.seeded:]
-    places = []
-    for rank, match in enumerate(located.matches, 1):
-        entry = {"rank": rank, "id": match.id, "session": match.place.session, "frame": match.place.frame,
-                 "distance": round(match.distance, 6), "pose": pose_list(match.place.pose)}
-        candidate = candidates.get(match.id)
-        if candidate is not None:
-            registration = candidate.registration
-            entry["verification"] = {
-                "place_T_query": pose_list(registration.place_T_query),
-                "yaw_deg": round(float(np.degrees(registration.yaw)), 3),
-                "translation_m": round(registration.translation, 4), "fitness": round(registration.fitness, 4),
-                "inlier_rmse_m": round(registration.inlier_rmse, 4), "confidence": round(candidate.confidence, 4),
-                "verified": candidate.verified, "world_T_query": pose_list(candidate.world_T_query)}
-        places.append(entry)
-    places += [{"rank": None, "id": c.match.id, "session": c.match.place.session, "frame": c.match.place.frame,
-                "near_apr": True, "distance": round(c.match.distance, 6), "pose": pose_list(c.match.place.pose),
-                "verification": {"confidence": round(c.confidence, 4), "verified": c.verified,
-                                 "fitness": round(c.registration.fitness, 4),
-                                 "world_T_query": pose_list(c.world_T_query)}} for c in near_apr]
-    return {"places": places, "pose": pose_list(located.pose), "pose_source": located.pose_source,
+    places = [_place_json(rank, match, candidates.get(match.id)) for rank, match in enumerate(located.matches, 1)]
+    places += [{**_place_json(None, candidate.match, candidate), "near_apr": True} for candidate in near_apr]
+    return {"places": places, "pose": _pose_list(located.pose), "pose_source": located.pose_source,
             "confidence": round(located.confidence, 4), "calibrated": located.verification.calibrated,
             "apr": None if located.apr_pose is None else
-            {"pose": pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4),
+            {"pose": _pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4),
              "calibrated": located.apr_calibrated},
             "seconds": {key: round(value, 4) for key, value in located.seconds.items()}}

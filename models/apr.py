@@ -29,6 +29,7 @@ checkpoint); rotations as the log of the unit quaternion (w >= 0) of world_R_sen
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -39,6 +40,7 @@ from scipy.spatial.transform import Rotation
 from torch import nn
 
 from lidarplace.models.apr_config import AprConfig, AprError
+from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import crop_range, farthest_point_indices, random_sample, voxel_downsample
 from lidarplace.scans.projections import range_image
 from lidarplace.scans.sensor_inference import scan_mismatch
@@ -76,10 +78,15 @@ def cropped_cloud(points: np.ndarray, config: AprConfig) -> np.ndarray:
     return cloud
 
 
+def cropped_inputs(cloud: np.ndarray, config: AprConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The model's inputs from a cloud cropped already (`cropped_cloud`): (points, 3) metres and the (2, H, W)
+    range image."""
+    return sample_points(cloud, config, seed), project_range(range_cloud(cloud, config, seed), config)
+
+
 def prepare_inputs(points: np.ndarray, config: AprConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The model's inputs from one cloud: (points, 3) metres and the (2, H, W) range image."""
-    cloud = cropped_cloud(points, config)
-    return sample_points(cloud, config, seed), project_range(range_cloud(cloud, config, seed), config)
+    return cropped_inputs(cropped_cloud(points, config), config, seed)
 
 
 Groups = list[tuple[np.ndarray, np.ndarray | None]]
@@ -461,15 +468,9 @@ def answer_head(config: AprConfig) -> str:
 
 def head_spreads(head_poses: dict[str, np.ndarray]) -> np.ndarray:
     """(B, 2): the largest distance (m) and rotation angle (deg) between the poses the heads give."""
-    names = list(head_poses)
-    positions = np.stack([head_poses[name][:, :3, 3] for name in names], axis=1)  # (B, heads, 3)
-    distance = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=3).max(axis=(1, 2))
-    angles = []
-    for a in range(len(names)):
-        for b in range(a + 1, len(names)):
-            relative = np.transpose(head_poses[names[a]][:, :3, :3], (0, 2, 1)) @ head_poses[names[b]][:, :3, :3]
-            angles.append(np.degrees(Rotation.from_matrix(relative).magnitude()))
-    return np.column_stack([distance, np.max(angles, axis=0)])
+    pairs = [pose_errors(head_poses[a], head_poses[b]) for a, b in itertools.combinations(head_poses, 2)]
+    return np.column_stack([np.max([position for position, _ in pairs], axis=0),
+                            np.degrees(np.max([rotation for _, rotation in pairs], axis=0))])
 
 
 @dataclass(frozen=True)
@@ -524,18 +525,21 @@ class PoseRegressor:
     def calibrated(self) -> bool:
         return self.confidence.calibrated
 
-    @property
+    @functools.cached_property
     def place_hash(self) -> str | None:
-        """The config hash of the place encoder, so that a caller holding its descriptor can pass it."""
+        """The config hash of the place encoder, so that a caller holding its descriptor can pass it (hashing
+        the encoder's weights takes milliseconds: once per model, not per query)."""
         name = self.net.config.place_encoder
         return place_encoder(name).config_hash if name else None
 
     def head_poses(self, clouds: list[np.ndarray], places: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Per head (and "scene" where the model regresses scene coordinates), (B, 4, 4) world_T_sensor;
         `places` are the clouds' place descriptors where the caller has them."""
+        return self._cropped_head_poses([cropped_cloud(cloud, self.net.config) for cloud in clouds], places)
+
+    def _cropped_head_poses(self, clouds: list[np.ndarray], places: np.ndarray | None) -> dict[str, np.ndarray]:
         config = self.net.config
-        clouds = [cropped_cloud(cloud, config) for cloud in clouds]
-        inputs = [prepare_inputs(cloud, config) for cloud in clouds]
+        inputs = [cropped_inputs(cloud, config) for cloud in clouds]
         groups = [sample_groups(i[0], config) for i in inputs]
         if places is None:
             places = place_descriptors(clouds, config)
@@ -547,13 +551,13 @@ class PoseRegressor:
         """The answer's poses and confidences; a scan that its sensor profile cannot have seen is refused."""
         config = self.net.config
         profile = get_sensor(config.sensor)
+        cropped = [cropped_cloud(cloud, config) for cloud in clouds]
         for cloud in clouds:
-            cropped_cloud(cloud, config)
             problem = scan_mismatch(cloud[::4] if len(cloud) >= 4000 else cloud, profile)
             if problem is not None:
                 raise AprError(f"the scan does not look like one of the pose model's sensor ({config.sensor}): "
                                f"{problem}; expected a scan from the sensor the model was trained on")
-        poses = self.head_poses(clouds, places)
+        poses = self._cropped_head_poses(cropped, places)
         return poses[answer_head(config)], self.confidence(head_spreads(poses))
 
     def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]:

@@ -131,8 +131,8 @@ class TrainingConfig:
     rft_ratio: float = 0.0
     max_minutes: float = 0.0  # stop after the first epoch that ends past this wall time (0: no limit)
     anchor_spacing: float = 5.0  # metres between the anchors of the heads' anchor classification (0: none)
-    # steps of `place_batch` cached place descriptors (no point or range branch, so about 5 ms each) that train
-    # the place pathway and the heads before the first epoch: the place descriptor alone tells the anchor
+    # steps of `place_batch` cached place descriptors (no point or range branch: 35 ms each on one loaded core) that
+    # train the place pathway and the heads before the first epoch: the place descriptor alone tells the anchor
     # (docs/pose.md), and the full network would need tens of epochs to learn that from its batches of 16
     place_warmup_steps: int = 3000
     place_batch: int = 64
@@ -156,8 +156,8 @@ class PreparedViews:
     """Cached views of a sequence's frames: V views of F frames (view 0 as driven, then one per LTI offset)."""
 
     points: np.ndarray  # (V, N, 3) float32, the point branch's sampled points, metres
-    range_points: np.ndarray  # (V, R, C) float32 (R = range_points), or (sum of view sizes, C) with offsets
-    range_offsets: np.ndarray  # (V + 1,) int64 start of each view's range points in `range_points` (flattened)
+    range_points: np.ndarray  # (sum of the views' sizes, C) float32, every view's range-image points in turn
+    range_offsets: np.ndarray  # (V + 1,) int64 start of each view's range points in `range_points`
     centres: list[np.ndarray]  # per level (V, S) int32
     neighbours: list[np.ndarray | None]  # per level (V, S, K) int32, None for a level without a radius
     poses: np.ndarray  # (V, 4, 4)
@@ -279,7 +279,8 @@ def rft_frames(lengths: list[int], ratio: float, rng: np.random.Generator) -> np
 
 @dataclass
 class _MapViews:
-    """The training views of all map sequences, by frame: views[frame] lists (sequence, view index)."""
+    """The training views of all map sequences by frame of the map (the sequences' frames in turn): `driven[f]`
+    is frame f's (sequence, view) as driven, `lateral[f]` its lateral views."""
 
     prepared: list[PreparedViews]
     driven: list[tuple[int, int]] = field(default_factory=list)
@@ -301,8 +302,9 @@ class _MapViews:
 
 def _batch(views: list[tuple[PreparedViews, int]], config: TrainingConfig, rng: np.random.Generator | None,
            normalisation: PoseNormalisation, device: str) -> tuple:
-    """Network inputs, pose targets and scene-coordinate targets of cached views, each moved by a fresh SSDA
-    transform when `rng` is given."""
+    """Network inputs, pose targets, scene-coordinate targets (where the network regresses them) and place
+    descriptors (where it takes them) of cached views, each moved by a fresh SSDA transform when `rng` is
+    given."""
     points, images, groups, poses, scene, places = [], [], [], [], [], []
     for prepared, view in views:
         sampled, cloud, pose = prepared.points[view], prepared.range_cloud(view), prepared.poses[view]
@@ -316,11 +318,12 @@ def _batch(views: list[tuple[PreparedViews, int]], config: TrainingConfig, rng: 
         poses.append(pose)
         if prepared.places is not None:
             places.append(prepared.places[view])
-        world = transform_points(last_centres(sampled, groups[-1]), pose)[:, :3]
-        scene.append((world - np.asarray(normalisation.mean)) / normalisation.scale)
+        if config.model.scene_coordinates:
+            world = transform_points(last_centres(sampled, groups[-1]), pose)[:, :3]
+            scene.append((world - np.asarray(normalisation.mean)) / normalisation.scale)
     return (torch.as_tensor(np.stack(points), device=device), torch.as_tensor(np.stack(images), device=device),
             batch_groups(groups, device), torch.as_tensor(normalisation.targets(np.stack(poses)), device=device),
-            torch.as_tensor(np.stack(scene), dtype=torch.float32, device=device),
+            torch.as_tensor(np.stack(scene), dtype=torch.float32, device=device) if scene else None,
             torch.as_tensor(np.stack(places), device=device) if places else None)
 
 
@@ -338,12 +341,16 @@ def _head_poses(net: AprNet, prepared: PreparedViews, normalisation: PoseNormali
     return {name: np.concatenate([o[name] for o in outputs]) for name in outputs[0]}
 
 
-def validation_errors(head_poses: dict[str, np.ndarray], truth: np.ndarray, head: str = "fused") -> dict:
-    position, rotation = pose_errors(head_poses[head], truth)
-    degrees = np.degrees(rotation)
+def error_summary(position: np.ndarray, degrees: np.ndarray) -> dict:
+    """Median and 90th percentile of position (m) and orientation (deg) errors."""
     return {"position_median_m": float(np.median(position)), "orientation_median_deg": float(np.median(degrees)),
             "position_p90_m": float(np.percentile(position, 90)),
             "orientation_p90_deg": float(np.percentile(degrees, 90))}
+
+
+def validation_errors(head_poses: dict[str, np.ndarray], truth: np.ndarray, head: str = "fused") -> dict:
+    position, rotation = pose_errors(head_poses[head], truth)
+    return error_summary(position, np.degrees(rotation))
 
 
 def fit_confidence(head_poses: dict[str, np.ndarray], truth: np.ndarray, head: str = "fused",
@@ -435,8 +442,9 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
 
     views = _MapViews([prepare(path, config.lti_offsets) for path in sequence_paths])
     checked = prepare(validation, ()) if validation is not None else None
-    normalisation = PoseNormalisation.of(views.poses())
-    anchors = trajectory_anchors(views.poses()[:, :3, 3], config.anchor_spacing) if config.anchor_spacing else None
+    map_poses = views.poses()
+    normalisation = PoseNormalisation.of(map_poses)
+    anchors = trajectory_anchors(map_poses[:, :3, 3], config.anchor_spacing) if config.anchor_spacing else None
     if anchors is not None:
         model = replace(model, anchors=len(anchors))
     torch.manual_seed(config.seed)
@@ -513,11 +521,12 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
         if best is None or score < best["score"]:
             best = {"epoch": epoch, "score": score}
             _save_weights(net, out)
+        state = io.BytesIO()
         torch.save({"net": net.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
                     "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": history,
                     "best": best, "epoch": epoch, "config": _record(config),
-                    "normalisation": asdict(normalisation)}, _temporary(out / STATE))
-        os.replace(_temporary(out / STATE), out / STATE)
+                    "normalisation": asdict(normalisation)}, state)
+        write_atomic(out / STATE, state.getvalue())
         if checked is not None:
             plot_validation(history, out / PLOT)
     net.load_state_dict(load_tensors((out / WEIGHTS).read_bytes()))
@@ -553,10 +562,6 @@ def _warm_up_place(net: AprNet, views: _MapViews, normalisation: PoseNormalisati
         optimiser.step()
 
 
-def _temporary(path: Path) -> Path:
-    return path.with_name(path.name + ".partial")
-
-
 def _save_weights(net: AprNet, out: Path) -> None:
     tensors = {name: value.detach().cpu().contiguous() for name, value in net.state_dict().items()}
     write_atomic(out / WEIGHTS, save_tensors(tensors))
@@ -567,13 +572,6 @@ def _save_meta(regressor: PoseRegressor, out: Path) -> None:
             "normalisation": asdict(regressor.normalisation), "confidence": asdict(regressor.confidence),
             "place_encoder_hash": regressor.place_hash, "training": regressor.info}
     write_atomic(out / META, json.dumps(meta, indent=2).encode())
-
-
-def save_pose_model(regressor: PoseRegressor, out: str | os.PathLike) -> Path:
-    out = Path(out)
-    _save_weights(regressor.net, out)
-    _save_meta(regressor, out)
-    return out
 
 
 def load_pose_model(folder: str | os.PathLike) -> PoseRegressor:
