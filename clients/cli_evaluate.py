@@ -109,6 +109,8 @@ def groundtruth(
         path = save_groundtruth(out if out is not None else folder, truth, chosen)
     typer.echo(f"{chosen.describe()}\n{int(truth.is_query.sum())} queries among {len(truth.is_query)} frames, "
                f"{int((truth.is_query & truth.has_positive).sum())} with a positive\nwrote {path}")
+    for warning in truth.warnings:
+        typer.echo(f"warning: {warning['message']}")
 
 
 def _load_descriptors(path: Path) -> np.ndarray:

@@ -47,11 +47,12 @@ class PositiveSets:
 class GroundTruth:
     """For every frame of the query session: whether it is a query, how many leading database rows it may
     retrieve (all of them across sessions; the frames at least `time_exclusion` older within a sequence),
-    and its positives among those rows."""
+    its positives among those rows, and the `degeneracy_warnings` of the protocol on these poses."""
 
     is_query: np.ndarray  # bool (Q,)
     database_size: np.ndarray  # int64 (Q,)
     positives: PositiveSets
+    warnings: list[dict]
 
     @property
     def has_positive(self) -> np.ndarray:
@@ -111,6 +112,57 @@ def _positive_sets(query_positions, db_positions, database_size, protocol) -> Po
     return PositiveSets(indptr, rows[order])
 
 
+WARN_SHARE = 0.5
+
+
+def _all_within(query_positions, db_positions, database_size, radius: float) -> np.ndarray:
+    """Whether every database row a query may retrieve lies at most `radius` from it."""
+    # Only a query with at least as many rows in the ball as it may retrieve can qualify; check those exactly.
+    in_ball = cKDTree(db_positions).query_ball_point(query_positions, radius * (1 + 1e-9) + 1e-9,
+                                                     return_length=True)
+    covered = np.zeros(len(query_positions), bool)
+    for query in np.flatnonzero((in_ball >= database_size) & (database_size > 0)):
+        covered[query] = metric_distance(query_positions[query], db_positions[:database_size[query]]).max() <= radius
+    return covered
+
+
+def degeneracy_warnings(query_positions, db_positions, is_query, database_size, positives: PositiveSets,
+                        protocol: Protocol) -> list[dict]:
+    """Warnings for a protocol that cannot count an error on at least `WARN_SHARE` of the queries:
+    `no-negative` where every database row a query may retrieve is a positive (a wrong match is impossible),
+    `no-false-positive` where every one is a positive or inside the ignore band (an FP is impossible)."""
+    queries = int(is_query.sum())
+    no_negative = is_query & (positives.counts == database_size)
+    checks = [("no-negative", "positive_radius", no_negative,
+               f"the {protocol.positive_radius:g} m positive radius", "be wrong", "recall and max-F1",
+               "use a smaller positive_radius (--set positive_radius=...)")]
+    if protocol.ignore_radius is not None:
+        no_false_positive = is_query & _all_within(query_positions, db_positions, database_size,
+                                                   protocol.ignore_radius)
+        # Where the band adds no query to those without a negative, the positive radius alone is to blame.
+        if no_false_positive.sum() > no_negative.sum():
+            checks.append(("no-false-positive", "ignore_radius", no_false_positive,
+                           f"the {protocol.ignore_radius:g} m ignore band (or is a positive)",
+                           "count as a false positive", "precision and max-F1",
+                           "use --set ignore_radius=none or a smaller ignore_radius"))
+    warnings = []
+    for kind, field_name, affected, where, cannot, metrics, fix in checks:
+        count = int(affected.sum())
+        if queries == 0 or count / queries < WARN_SHARE:
+            continue
+        if count == queries:
+            what = f"all {queries} queries lies within {where}: no match can {cannot}, so {metrics} mean nothing"
+        else:
+            what = (f"{count} of {queries} queries ({count / queries:.1%}) lies within {where}: their matches "
+                    f"cannot {cannot}, so only the other {queries - count} can add errors to {metrics}")
+        warnings.append({
+            "kind": kind, "field": field_name, "value": getattr(protocol, field_name),
+            "num_affected": count, "num_queries": queries, "share": count / queries, "degenerate": count == queries,
+            "message": f"{protocol.name}: every database frame of {what}; {fix}",
+        })
+    return warnings
+
+
 def within_sequence_truth(poses: np.ndarray, times: np.ndarray, protocol: Protocol) -> GroundTruth:
     """Loop-closure ground truth: frame q is a query when a frame at least `time_exclusion` older exists,
     and a revisit when one of those frames lies within `positive_radius`."""
@@ -120,7 +172,9 @@ def within_sequence_truth(poses: np.ndarray, times: np.ndarray, protocol: Protoc
     times = check_times(times, len(positions))
     database_size = np.searchsorted(times, times - protocol.time_exclusion, side="right").astype(np.int64)
     positives = _positive_sets(positions, positions, database_size, protocol)
-    return GroundTruth(database_size > 0, database_size, positives)
+    is_query = database_size > 0
+    return GroundTruth(is_query, database_size, positives,
+                       degeneracy_warnings(positions, positions, is_query, database_size, positives, protocol))
 
 
 def across_sessions_truth(query_poses: np.ndarray, db_poses: np.ndarray, protocol: Protocol) -> GroundTruth:
@@ -131,7 +185,10 @@ def across_sessions_truth(query_poses: np.ndarray, db_poses: np.ndarray, protoco
     db_positions = positions_of(db_poses, protocol.position_dims, "database poses")
     database_size = np.full(len(query_positions), len(db_positions), dtype=np.int64)
     positives = _positive_sets(query_positions, db_positions, database_size, protocol)
-    return GroundTruth(np.ones(len(query_positions), bool), database_size, positives)
+    is_query = np.ones(len(query_positions), bool)
+    return GroundTruth(is_query, database_size, positives,
+                       degeneracy_warnings(query_positions, db_positions, is_query, database_size, positives,
+                                           protocol))
 
 
 def groundtruth_filename(protocol: Protocol) -> str:
@@ -152,7 +209,8 @@ def save_groundtruth(folder: str | os.PathLike, truth: GroundTruth, protocol: Pr
     buffer = io.BytesIO()
     np.savez(buffer, is_query=truth.is_query, database_size=truth.database_size,
              has_positive=truth.has_positive, positives_indptr=truth.positives.indptr,
-             positives_indices=truth.positives.indices, protocol=np.array(protocol.model_dump_json()))
+             positives_indices=truth.positives.indices, protocol=np.array(protocol.model_dump_json()),
+             warnings=np.array(json.dumps(truth.warnings)))
     write_atomic(path, buffer.getvalue())
     return path
 
@@ -162,7 +220,8 @@ def load_groundtruth(path: str | os.PathLike) -> tuple[GroundTruth, dict]:
     try:
         with np.load(path, allow_pickle=False) as data:
             truth = GroundTruth(data["is_query"], data["database_size"],
-                                PositiveSets(data["positives_indptr"], data["positives_indices"]))
+                                PositiveSets(data["positives_indptr"], data["positives_indices"]),
+                                json.loads(str(data["warnings"])))
             protocol = json.loads(str(data["protocol"]))
     except (OSError, KeyError, ValueError) as error:
         raise GroundTruthError(f"{path}: not a ground-truth file written by lidarplace ({error})") from None

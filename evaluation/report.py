@@ -153,6 +153,7 @@ def summary_lines(result: dict) -> list[str]:
             line += (f" (P {run['f1_precision']:.4f}, R {run['f1_recall']:.4f} at distance "
                      f"< {run['f1_threshold']:.3f})")
         lines.append(line)
+        lines += [f"warning: {warning['message']}" for warning in run["warnings"]]
     if "pairs" in result:
         lines.append(f"mean over {len(result['pairs']) - len(result['skipped_pairs'])} pairs: recall@1 "
                      f"{percent(result['recall_at_1'])}, recall@1% {percent(result['recall_at_1_percent'])}, "

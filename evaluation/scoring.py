@@ -99,6 +99,7 @@ def score(query_descriptors: np.ndarray, db_descriptors: np.ndarray, query_posit
         "num_database": len(db_positions),
         "num_queries": len(query_rows),
         "num_with_positive": int(has_positive.sum()),
+        "warnings": truth.warnings,
         **_recall_metrics(first_hit[has_positive], len(db_positions), protocol),
         **_precision_recall(distances[:, 0], true_distance[:, 0], has_positive, protocol),
     }

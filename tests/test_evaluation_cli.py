@@ -27,11 +27,11 @@ def make_world(seed=0):
     return np.column_stack([xy, z - 1.7]).astype(np.float64)
 
 
-def write_session(folder, world, phase, frames=FRAMES):
+def write_session(folder, world, phase, frames=FRAMES, radius=20.0):
     """Two laps of a 20 m circle, a frame every 2 s (48 s a lap), scans seen from each pose within 50 m."""
     angles = phase + np.linspace(0, 4 * np.pi, frames, endpoint=False)
     poses = np.tile(np.eye(4), (frames, 1, 1))
-    poses[:, 0, 3], poses[:, 1, 3] = 20 * np.cos(angles), 20 * np.sin(angles)
+    poses[:, 0, 3], poses[:, 1, 3] = radius * np.cos(angles), radius * np.sin(angles)
     yaw = angles + np.pi / 2
     poses[:, 0, 0], poses[:, 0, 1] = np.cos(yaw), -np.sin(yaw)
     poses[:, 1, 0], poses[:, 1, 1] = np.sin(yaw), np.cos(yaw)
@@ -66,7 +66,7 @@ def test_within_sequence_encoder_and_descriptor_forms_agree(sessions, tmp_path):
     encoded = run("evaluate", "--sequence", sequence, "--encoder", "scancontext", "--protocol", "kitti-logg3d",
                   "--out", tmp_path / "encoder")
     assert encoded.exit_code == 0, encoded.output
-    assert "recall@1" in encoded.output
+    assert "recall@1" in encoded.output and "warning" not in encoded.output
     for name in ("report.json", "queries.csv", "pr_curve.png", "recall_at_n.png", "descriptors_morning.npy"):
         assert (tmp_path / "encoder" / name).is_file()
     assert (tmp_path / "encoder" / "pr_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -76,6 +76,7 @@ def test_within_sequence_encoder_and_descriptor_forms_agree(sessions, tmp_path):
     assert report["manifest"]["versions"]["numpy"] == np.__version__
     # Frames 15..47 are queries (30 s after the start); frames 24..47 (second lap) revisit frames 0..23.
     assert report["metrics"]["num_queries"] == 33 and report["metrics"]["num_with_positive"] == 24
+    assert report["metrics"]["warnings"] == []  # 40 m across: wrong matches beyond the 20 m band exist
     with open(tmp_path / "encoder" / "queries.csv") as stream:
         rows = list(csv.DictReader(stream))
     assert [int(row["query_id"]) for row in rows] == list(range(15, 48))
@@ -102,6 +103,29 @@ def test_across_sessions_pair_and_every_pair(sessions, tmp_path):
     assert every.exit_code == 0, every.output
     assert len(metrics(tmp_path / "every")["pairs"]) == 2
     assert "mean over 2 pairs" in every.output
+
+
+def test_a_protocol_that_cannot_count_an_error_is_reported(tmp_path):
+    room = tmp_path / "room"
+    write_session(room, make_world(), 0.0, radius=6.0)  # 12 m across: inside kitti-logg3d's 20 m band
+    descriptors = tmp_path / "random.npy"
+    rows = np.random.default_rng(0).normal(size=(FRAMES, 8))
+    np.save(descriptors, (rows / np.linalg.norm(rows, axis=1, keepdims=True)).astype(np.float32))
+    band = run("evaluate", "--sequence", room, "--descriptors", descriptors, "--protocol", "kitti-logg3d",
+               "--out", tmp_path / "band")
+    assert band.exit_code == 0, band.output
+    assert ("warning: kitti-logg3d: every database frame of all 33 queries lies within the 20 m ignore band"
+            in band.output) and "--set ignore_radius=none" in band.output
+    [warning] = metrics(tmp_path / "band")["warnings"]
+    assert warning | {"message": None} == {"kind": "no-false-positive", "field": "ignore_radius", "value": 20.0,
+                                           "num_affected": 33, "num_queries": 33, "share": 1.0, "degenerate": True,
+                                           "message": None}
+    truth = run("groundtruth", "--sequence", room, "--protocol", "kitti-logg3d", "--out", tmp_path)
+    assert truth.exit_code == 0 and f"warning: {warning['message']}" in truth.output
+    no_band = run("evaluate", "--sequence", room, "--descriptors", descriptors, "--protocol", "kitti-logg3d",
+                  "--set", "ignore_radius=none", "--out", tmp_path / "no_band")
+    assert no_band.exit_code == 0 and "warning" not in no_band.output
+    assert metrics(tmp_path / "no_band")["warnings"] == []
 
 
 def test_groundtruth_command(sessions, tmp_path):

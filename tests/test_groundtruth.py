@@ -58,6 +58,59 @@ def test_across_sessions_positive_sets():
     assert strict.positives[0].tolist() == [0, 1]
 
 
+def two_laps(radius):
+    """Two laps of a circle, 24 frames a lap, a frame every 2 s: under kitti-logg3d frames 15..47 are queries."""
+    angles = np.linspace(0, 4 * np.pi, 48, endpoint=False)
+    return np.column_stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(48)]), 2.0 * np.arange(48)
+
+
+def warned(truth):
+    return [(w["kind"], w["field"], w["num_affected"], w["num_queries"], w["degenerate"]) for w in truth.warnings]
+
+
+def test_ignore_band_over_a_small_scene_is_degenerate():
+    positions, times = two_laps(6.0)  # 12 m across: inside kitti-logg3d's 20 m band
+    truth = within_sequence_truth(positions, times, get_protocol("kitti-logg3d"))
+    assert warned(truth) == [("no-false-positive", "ignore_radius", 33, 33, True)]
+    assert truth.warnings[0]["message"] == (
+        "kitti-logg3d: every database frame of all 33 queries lies within the 20 m ignore band (or is a "
+        "positive): no match can count as a false positive, so precision and max-F1 mean nothing; use --set "
+        "ignore_radius=none or a smaller ignore_radius")
+    assert within_sequence_truth(positions, times, get_protocol("kitti-logg3d", {"ignore_radius": "none"})).warnings \
+        == []
+    # 40 m across: the frames opposite a query lie beyond the band.
+    assert within_sequence_truth(*two_laps(20.0), get_protocol("kitti-logg3d")).warnings == []
+
+
+def test_band_check_counts_only_the_frames_a_query_may_retrieve():
+    # Frame 3 (t 45) may retrieve frames 0 and 1, 5 m away, inside the band; frame 2, 95 m away, is too recent.
+    # Frame 2 (t 40) retrieves the same two frames from 100 m. So half the queries: the warning's threshold.
+    positions = np.array([[0, 0, 0], [10, 0, 0], [100, 0, 0], [5, 0, 0]], float)
+    truth = within_sequence_truth(positions, np.array([0.0, 10, 40, 45]), get_protocol("kitti-logg3d"))
+    assert warned(truth) == [("no-false-positive", "ignore_radius", 1, 2, False)]
+    assert "1 of 2 queries (50.0%)" in truth.warnings[0]["message"]
+
+
+def test_positive_radius_over_the_scene_leaves_no_negative():
+    positions, times = two_laps(6.0)
+    for band in ("none", 30):  # a band that adds nothing to the positive radius gets no warning of its own
+        protocol = get_protocol("kitti-logg3d", {"positive_radius": 12.5, "ignore_radius": band})
+        truth = within_sequence_truth(positions, times, protocol)
+        assert warned(truth) == [("no-negative", "positive_radius", 33, 33, True)]
+        assert "use a smaller positive_radius" in truth.warnings[0]["message"]
+
+
+def test_across_sessions_warns_from_half_the_queries_with_the_share():
+    db = np.array([[0.0, 0], [10, 0]])
+    covered, far = [5.0, 0], [100.0, 0]
+    truth = across_sessions_truth(np.array([covered, covered, covered, far]), db, get_protocol("pnv"))
+    assert warned(truth) == [("no-negative", "positive_radius", 3, 4, False)]
+    assert truth.warnings[0]["share"] == 0.75
+    assert "every database frame of 3 of 4 queries (75.0%) lies within the 25 m positive radius" \
+        in truth.warnings[0]["message"]
+    assert across_sessions_truth(np.array([covered, far, far]), db, get_protocol("pnv")).warnings == []
+
+
 def test_file_named_by_parameters_round_trips(tmp_path):
     protocol = get_protocol("kitti-logg3d")
     truth = within_sequence_truth(np.zeros((3, 3)), np.array([0.0, 31, 62]), protocol)
@@ -67,6 +120,7 @@ def test_file_named_by_parameters_round_trips(tmp_path):
     assert values == protocol.model_dump()
     assert loaded.has_positive.tolist() == [False, True, True]
     assert loaded.positives[2].tolist() == [0, 1]
+    assert loaded.warnings == truth.warnings and truth.warnings[0]["kind"] == "no-negative"  # one place only
     assert groundtruth_filename(get_protocol("pnv")) == "positives_D-25_2D.npz"
     assert groundtruth_filename(get_protocol("wildplaces-intra")) == "is_revisit_D-3_T-600_2D_strict.npz"
     (tmp_path / "junk.npz").write_bytes(b"not a zip")

@@ -109,6 +109,7 @@ def test_client_covers_every_endpoint(tmp_path):
                                        overrides={"time_exclusion": 0.15})
         evaluated = client.wait_job(evaluation.id, timeout=90, poll=0.2)
         assert evaluated.state == "succeeded"
+        assert [w["kind"] for w in evaluated.result["warnings"]] == ["no-false-positive"]  # 6 m inside 20 m band
         assert evaluated.artifacts == ["pr_curve.png", "queries.csv", "recall_at_n.png", "report.json"]
         report = json.loads(client.get_artifact(evaluation.id, "report.json"))
         assert report["metrics"]["num_queries"] == 2 and report["manifest"]["protocol"]["time_exclusion"] == 0.15

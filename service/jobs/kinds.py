@@ -137,7 +137,7 @@ def run_evaluate(params: EvaluateParams, context: Context) -> dict:
     source = {"encoder": encoder.identity, "rerank": params.rerank,
               "candidates": params.candidates if params.rerank else None}
     written = write_report(context.artifacts, result, build_manifest(protocol, data, source))
-    return {"protocol": protocol.name, "summary": summary_lines(result),
+    return {"protocol": protocol.name, "summary": summary_lines(result), "warnings": result["warnings"],
             "recall_at_1": result.get("recall_at_1"), "max_f1": result.get("max_f1"),
             "artifacts": sorted(path.name for path in written.values())}
 
