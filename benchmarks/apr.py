@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 from lidarplace.models.apr_config import preset
-from lidarplace.models.apr_training import TrainingConfig, error_summary, train_pose_model
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
+from lidarplace.training.apr import TrainingConfig, error_summary, train_pose_model
 
 HKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "hku_1"
 HKU_TEST = 40

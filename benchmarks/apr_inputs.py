@@ -16,9 +16,9 @@ import numpy as np
 import torch
 
 from lidarplace.models.apr import PoseNormalisation, place_descriptors, prepare_inputs, sample_groups
-from lidarplace.models.apr_training import TrainingConfig, _batch, augment, augmentation_transform, prepare_sequence
 from lidarplace.scans.preprocess import crop_range
 from lidarplace.scans.sequence import open_sequence
+from lidarplace.training.apr import TrainingConfig, _batch, augment, augmentation_transform, prepare_sequence
 
 
 def main() -> None:

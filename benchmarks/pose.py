@@ -74,7 +74,7 @@ def main() -> None:
     pose_model = None
     if args.apr_epochs:
         from lidarplace.models.apr_config import preset
-        from lidarplace.models.apr_training import TrainingConfig, train_pose_model
+        from lidarplace.training.apr import TrainingConfig, train_pose_model
 
         started = time.perf_counter()
         pose_model = train_pose_model([out / "sim" / "00"], out / "apr", TrainingConfig(

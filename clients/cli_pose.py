@@ -96,7 +96,7 @@ def _pose_model_of(database, pose_model: Path | None):
     """The APR named on the command line (checked against the database's map), else the database's own, else
     None."""
     from lidarplace.index.localise import check_pose_model_fits
-    from lidarplace.models.apr_training import database_pose_model, load_pose_model
+    from lidarplace.training.apr import database_pose_model, load_pose_model
 
     if pose_model is None:
         return database_pose_model(database.path)
@@ -180,9 +180,9 @@ def train_pose(
 ) -> None:
     """Train an absolute pose regressor on one map (its poses normalised per map, stored in the checkpoint)."""
     from lidarplace.models.apr_config import preset as apr_preset
-    from lidarplace.models.apr_training import TrainingConfig, attach_to_database, train_pose_model
     from lidarplace.scans.sensor_inference import infer_sensor
     from lidarplace.scans.sequence import open_sequence
+    from lidarplace.training.apr import TrainingConfig, attach_to_database, train_pose_model
 
     with _exit_on_bad_input():
         fields = {}

@@ -12,9 +12,9 @@ from lidarplace.clients.errors import INPUT_ERRORS
 from lidarplace.clients.options import encoder_options
 from lidarplace.evaluation.protocols import ProtocolError
 from lidarplace.models.encoder import EncoderError
-from lidarplace.models.training.augment import Augmentation
-from lidarplace.models.training.config import TrainConfig
 from lidarplace.scans.sequence import SequenceError
+from lidarplace.training.augment import Augmentation
+from lidarplace.training.config import TrainConfig
 
 TRAIN_ERRORS = (EncoderError, ProtocolError, SequenceError, *INPUT_ERRORS)
 TRAINER = {name: field.default for name, field in TrainConfig.model_fields.items()}  # the options' defaults
@@ -84,7 +84,7 @@ def train(
     """Train with metric learning on pose-derived positives and negatives; prints the history as JSON."""
     import torch  # loaded here, not at import, so that `lidarplace --help` stays quick
 
-    from lidarplace.models.training.loop import train as run_training
+    from lidarplace.training.loop import train as run_training
 
     try:
         if device.startswith("cuda") and not torch.cuda.is_available():

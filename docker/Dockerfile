@@ -20,6 +20,7 @@ COPY scans scans
 COPY models models
 COPY index index
 COPY evaluation evaluation
+COPY training training
 COPY service service
 COPY clients clients
 RUN pip install --no-cache-dir .

@@ -343,7 +343,7 @@ class AprNet(nn.Module):
 
     def place_only(self, place: torch.Tensor) -> dict[str, torch.Tensor]:
         """The heads' answers from the place descriptors alone (the point and range features zero): what
-        `lidarplace.models.apr_training` warms the place pathway up on."""
+        `lidarplace.training.apr` warms the place pathway up on."""
         zero = torch.zeros(len(place), self.config.feature_dim, device=place.device)
         return self.pose_heads(zero, zero, place)
 
@@ -477,7 +477,7 @@ def head_spreads(head_poses: dict[str, np.ndarray]) -> np.ndarray:
 class ConfidenceModel:
     """The probability that the APR pose is within `position_m` and `orientation_deg` of the truth, from how far
     its three heads disagree: a logistic model of log(1 + spread) in metres and degrees, fitted on a validation
-    session (`lidarplace.models.apr_training.fit_confidence`). Without coefficients it is not calibrated and
+    session (`lidarplace.training.apr.fit_confidence`). Without coefficients it is not calibrated and
     gives exp(-d / 1 m), d the position spread."""
 
     coefficients: tuple = ()  # (bias, position weight, orientation weight)

@@ -17,7 +17,10 @@ from lidarplace.models.apr import (
     spatial_labels,
 )
 from lidarplace.models.apr_config import PRESETS, AprConfig, AprError, preset
-from lidarplace.models.apr_training import (
+from lidarplace.scans.preprocess import transform_points
+from lidarplace.scans.sensors import get_sensor
+from lidarplace.scans.sequence import open_sequence, write_sequence
+from lidarplace.training.apr import (
     PLOT,
     STATE,
     Augmentation,
@@ -34,9 +37,6 @@ from lidarplace.models.apr_training import (
     train_pose_model,
     trajectory_anchors,
 )
-from lidarplace.scans.preprocess import transform_points
-from lidarplace.scans.sensors import get_sensor
-from lidarplace.scans.sequence import open_sequence, write_sequence
 
 TINY = AprConfig(**TINY_APR)
 

@@ -384,10 +384,10 @@ def test_learned_encoder_database_needs_no_service_change(service, tmp_path):
 
 def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp_path):
     from lidarplace.models.apr_config import AprConfig
-    from lidarplace.models.apr_training import DATABASE_FOLDER, TrainingConfig, attach_to_database, train_pose_model
     from lidarplace.scans.io import read_scan
     from lidarplace.scans.sequence import write_sequence
     from lidarplace.service.databases import POSE_MODEL_FOLDER
+    from lidarplace.training.apr import DATABASE_FOLDER, TrainingConfig, attach_to_database, train_pose_model
 
     body = (real_data / "kitti00/000094.bin").read_bytes()
     assert filled.post("/v1/databases/k/query", content=body).json()["pose_estimates"]["apr"] is None

@@ -25,3 +25,14 @@ def test_dockerfile_runs_as_non_root_with_volume_and_health_check():
     assert "torch==2.13.0" in text and "/whl/cpu" in text
     compose = (DOCKER / "compose.yaml").read_text()
     assert "dockerfile: docker/Dockerfile" in compose and "/data" in compose
+
+
+def test_dockerfile_copies_every_installed_folder():
+    """`pip install .` in the image needs every folder pyproject's package-dir maps (a new stage included)."""
+    import tomllib
+
+    root = DOCKER.parent
+    folders = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values()
+    text = (DOCKER / "Dockerfile").read_text()
+    missing = [folder for folder in folders if f"COPY {folder} {folder}\n" not in text]
+    assert not missing, f"docker/Dockerfile does not copy {missing}"

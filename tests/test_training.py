@@ -7,11 +7,11 @@ from typer.testing import CliRunner
 
 from lidarplace.clients.cli import app
 from lidarplace.models.encoder import get_encoder
-from lidarplace.models.training.augment import Augmentation
-from lidarplace.models.training.data import load_frames
-from lidarplace.models.training.loop import PairSampler, TrainConfig, pair_masks, train
-from lidarplace.models.training.losses import LOSSES, batch_hard_triplet, multi_similarity, ordered_triplets
 from lidarplace.scans.synthetic import simulate
+from lidarplace.training.augment import Augmentation
+from lidarplace.training.data import load_frames
+from lidarplace.training.loop import PairSampler, TrainConfig, pair_masks, train
+from lidarplace.training.losses import LOSSES, batch_hard_triplet, multi_similarity, ordered_triplets
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

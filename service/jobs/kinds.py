@@ -163,7 +163,7 @@ def run_calibrate(params: CalibrateParams, context: Context) -> dict:
 
 
 def run_train(params: TrainParams, context: Context) -> dict:
-    from lidarplace.models.training.loop import TrainConfig, train
+    from lidarplace.training.loop import TrainConfig, train
 
     roots = context.settings.roots
     config = TrainConfig(

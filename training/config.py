@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from lidarplace.models.training.augment import Augmentation
+from lidarplace.training.augment import Augmentation
 
 
 class TrainConfig(BaseModel):

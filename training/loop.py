@@ -48,9 +48,9 @@ from lidarplace.index.database import RERANK_CANDIDATES
 from lidarplace.models.checkpoint import load_checkpoint, save_checkpoint
 from lidarplace.models.encoder import get_encoder
 from lidarplace.models.learned import LearnedEncoder
-from lidarplace.models.training.config import TrainConfig
-from lidarplace.models.training.data import FrameSet, TrainingDataError, load_frames
-from lidarplace.models.training.losses import LOSSES, aligned_distances, aligned_triplet, ordered_triplets
+from lidarplace.training.config import TrainConfig
+from lidarplace.training.data import FrameSet, TrainingDataError, load_frames
+from lidarplace.training.losses import LOSSES, aligned_distances, aligned_triplet, ordered_triplets
 
 STATE_FILE = "train_state.pt"
 

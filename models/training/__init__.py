@@ -1,1 +1,0 @@
-"""Training the learned encoders: frames from sequences, augmentation, metric losses, the loop."""
