@@ -1,8 +1,10 @@
-"""Absolute pose regression on held-out maps: train on session 00, choose the epoch and fit the confidence on 01,
-measure on every frame of 02; and on the real hku_1 run against ScanContext plus registration.
+"""Map-free pose on held-out maps: train a pose model (`--method scene-coordinates`, the default, or `apr`) on
+session 00, choose the epoch and fit the confidence on 01, measure on every frame of 02; and on the real hku_1
+run against ScanContext plus registration.
 
-Per world: training wall time and epochs, median and 90th-percentile position (m) and orientation (deg) errors
-of the fused head on session 02, the share within 2 m and 5 deg, the calibrated confidence checked there (of
+Per world: wall time of this run (preparation included; 0 where the run folder held a finished training),
+training time and epochs, median and 90th-percentile position (m) and orientation (deg) errors of the model's
+answer on session 02, the share within 2 m and 5 deg, the calibrated confidence checked there (of
 the answers with confidence >= 0.9, how many are within 2 m and 5 deg), milliseconds per query, and a
 reliability plot (`reliability.png`) and the validation curve (`validation.png`) in the run folder. A run
 folder that holds a finished or interrupted training is resumed, not trained again.
@@ -14,7 +16,7 @@ each registered against its top 3 places (voxels 0.4, 0.2, 0.1 m, 8 yaw hypothes
 registration, verified or not).
 
     .venv/bin/python benchmarks/apr.py --worlds var/apr/urban-9101 var/apr/campus-9102 --out var/apr/bench \\
-        --minutes 25 --epochs 150 [--hku] [--threads 2]
+        --minutes 25 [--method apr --epochs 150] [--hku] [--threads 2]
 """
 
 from __future__ import annotations
@@ -28,10 +30,12 @@ import numpy as np
 import torch
 
 from lidarplace.models.apr_config import preset
+from lidarplace.models.scene_coordinates import ScrConfig
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
 from lidarplace.training.apr import TrainingConfig, error_summary, train_pose_model
+from lidarplace.training.scene_coordinates import ScrTrainingConfig, train_scene_coordinates
 
 HKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "hku_1"
 HKU_TEST = 40
@@ -61,7 +65,7 @@ def plot_reliability(confidence: np.ndarray, right: np.ndarray, path: Path, titl
             counts.append(int(chosen.sum()))
     figure, axis = plt.subplots(figsize=(5, 5))
     axis.plot([0, 1], [0, 1], "--", color="grey", label="perfectly calibrated")
-    axis.plot(centres, shares, "o-", label="APR confidence")
+    axis.plot(centres, shares, "o-", label="confidence")
     for x, y, n in zip(centres, shares, counts, strict=True):
         axis.annotate(str(n), (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7)
     axis.set_xlabel("confidence (mean of the bin)")
@@ -91,9 +95,14 @@ def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray]:
 
 def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
     sensor = infer_sensor(open_sequence(maps[0]))
-    config = TrainingConfig(epochs=args.epochs, max_minutes=args.minutes, model=preset(args.preset, sensor=sensor))
+    budget = {"max_minutes": args.minutes, **({} if args.epochs is None else {"epochs": args.epochs})}
     started = time.perf_counter()
-    regressor = train_pose_model(maps, out, config, validation, args.cache)
+    if args.method == "apr":
+        config = TrainingConfig(**budget, model=preset(args.preset, sensor=sensor))
+        regressor = train_pose_model(maps, out, config, validation, args.cache)
+    else:
+        config = ScrTrainingConfig(**budget, model=ScrConfig(sensor=sensor))
+        regressor = train_scene_coordinates(maps, out, config, validation, args.cache)
     return regressor, sensor, time.perf_counter() - started
 
 
@@ -121,9 +130,10 @@ def hku_rows(args) -> list[dict]:
                            source.times[list(frames)])
         (folder / "world.json").write_text(json.dumps({"sensor": "livox-avia"}))
     test = open_sequence(folders["test"])
-    regressor, sensor, _ = train([folders["train"]], None, args.out / "hku_1" / "apr", args)
+    regressor, sensor, wall = train([folders["train"]], None, args.out / "hku_1" / args.method, args)
     result, _, _ = measure(regressor, test)
-    rows = [{"world": "hku_1 APR", "sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
+    rows = [{"world": f"hku_1 {args.method}", "sensor": sensor, "this_run_minutes": wall / 60,
+             "training_minutes": regressor.info["seconds"] / 60,
              "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"], **result}]
 
     from lidarplace.index.build import build_database
@@ -158,8 +168,9 @@ def main() -> None:
     parser.add_argument("--worlds", type=Path, nargs="*", default=[], help="`lidarplace simulate` outputs, 3 sessions")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--cache", type=Path, default=None, help="prepared frames (default DATA/cache/apr)")
-    parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--epochs", type=int, default=150)
+    parser.add_argument("--method", choices=("scene-coordinates", "apr"), default="scene-coordinates")
+    parser.add_argument("--preset", default="cpu", help="apr only")
+    parser.add_argument("--epochs", type=int, default=None, help="default: the method's")
     parser.add_argument("--minutes", type=float, default=60.0, help="training wall-time budget per map")
     parser.add_argument("--hku", action="store_true")
     parser.add_argument("--threads", type=int, default=2)
@@ -169,15 +180,18 @@ def main() -> None:
     if args.hku:
         rows += hku_rows(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "apr_benchmark.json").write_text(json.dumps(rows, indent=2))
-    print(f"{'map':<34} {'train min':>9} {'epochs':>7} {'pos med':>8} {'pos p90':>8} {'ori med':>8} {'ori p90':>8} "
+    (args.out / "apr_benchmark.json").write_text(json.dumps({"method": args.method, "rows": rows}, indent=2))
+    print(f"method: {args.method}")
+    print(f"{'map':<34} {'wall min':>8} {'train min':>9} {'epochs':>7} {'pos med':>8} {'pos p90':>8} {'ori med':>8} "
+          f"{'ori p90':>8} "
           f"{'<=2m5d':>7} {'conf>=.9':>9} {'ms':>6}")
     for row in rows:
         confident = "" if row.get("confident") is None else \
             f"{row['confident']}:{row['confident_within']:.2f}" if row["confident"] else "0"
         train_minutes = f"{row['training_minutes']:.1f}" if "training_minutes" in row else ""
+        wall = f"{row['this_run_minutes']:.1f}" if "this_run_minutes" in row else ""
         epochs = f"{row['best_epoch']}/{row['epochs']}" if "epochs" in row else ""
-        print(f"{row['world']:<34} {train_minutes:>9} {epochs:>7} {row['position_median_m']:8.2f} "
+        print(f"{row['world']:<34} {wall:>8} {train_minutes:>9} {epochs:>7} {row['position_median_m']:8.2f} "
               f"{row['position_p90_m']:8.2f} {row['orientation_median_deg']:8.2f} {row['orientation_p90_deg']:8.2f} "
               f"{row['within_2m_5deg']:7.2f} {confident:>9} {row['ms_per_query']:6.1f}")
     print(f"table: {args.out / 'apr_benchmark.json'}")

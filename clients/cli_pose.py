@@ -93,10 +93,10 @@ def calibrate(
 
 
 def _pose_model_of(database, pose_model: Path | None):
-    """The APR named on the command line (checked against the database's map), else the database's own, else
+    """The pose model named on the command line (checked against the database's map), else the database's own, else
     None."""
     from lidarplace.index.localise import check_pose_model_fits
-    from lidarplace.training.apr import database_pose_model, load_pose_model
+    from lidarplace.training.pose_models import database_pose_model, load_pose_model
 
     if pose_model is None:
         return database_pose_model(database.path)
@@ -115,7 +115,7 @@ def locate_command(
     db: Path = typer.Option(..., help="Database folder."),
     top: int = typer.Option(5, min=1, help="Places to return."),
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
-    pose_model: Path = typer.Option(None, help="APR checkpoint folder (default: the database's, if it has one)."),
+    pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
 ) -> None:
     """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
     from lidarplace.index.database import PlaceDatabase
@@ -155,36 +155,48 @@ def _progress_bars():
     return progress, bars
 
 
+METHODS = ("scene-coordinates", "apr")
+
+
 def train_pose(
     sequences: list[Path] = typer.Option(..., help="Sequences of one map, with poses (repeatable)."),
-    out: Path = typer.Option(..., help="Checkpoint folder: model.safetensors, apr.json, validation.png and the "
-                                       "train state a rerun resumes from."),
+    out: Path = typer.Option(..., help="Checkpoint folder: model.safetensors, scr.json or apr.json, validation.png "
+                                       "and the train state a rerun resumes from."),
     validation: Path = typer.Option(None, help="A session of the same map, not trained on: picks the best epoch "
                                                "and calibrates the confidence."),
-    preset: str = typer.Option("cpu", help="Model sizes: cpu (default, trains in minutes on 2 cores) or paper "
+    method: str = typer.Option("scene-coordinates", help="scene-coordinates (default: world coordinates of the "
+                                                         "scan's BEV cells, then RANSAC; docs/pose.md) or apr "
+                                                         "(APR-BiCA's direct regression)."),
+    preset: str = typer.Option("cpu", help="apr only: model sizes, cpu (trains in minutes on 2 cores) or paper "
                                            "(APR-BiCA's)."),
-    config: Path = typer.Option(None, help="JSON file of APR config fields that replace the preset's."),
-    sensor: str = typer.Option(None, help="Sensor profile of the range image (default: read from the data)."),
-    epochs: int = typer.Option(80, min=1, help="Passes over the map's frames."),
+    config: Path = typer.Option(None, help="JSON file of model config fields (ScrConfig or AprConfig) that replace "
+                                           "the defaults."),
+    sensor: str = typer.Option(None, help="Sensor profile of the map's scans (default: read from the data)."),
+    epochs: int = typer.Option(None, min=1, help="Passes over the training views (default: 12 for "
+                                                 "scene-coordinates, 80 for apr)."),
     batch_size: int = typer.Option(16, min=2, help="Scans per step."),
-    learning_rate: float = typer.Option(3e-4, help="Peak Adam learning rate (cosine schedule)."),
-    weight_decay: float = typer.Option(0.0, help="Adam weight decay (the paper: 5e-4)."),
-    augment: bool = typer.Option(True, help="SSDA augmentation (virtual sensor motion with the matching pose)."),
-    rft: float = typer.Option(0.0, help="RFT: share of each trajectory left out, as one random run, per epoch "
-                                        "(PELoc: 0.05)."),
+    learning_rate: float = typer.Option(None, help="Peak learning rate of the cosine schedule (default: 1e-3 for "
+                                                   "scene-coordinates, 3e-4 for apr)."),
+    weight_decay: float = typer.Option(None, help="Weight decay (default: 1e-4 for scene-coordinates, 0 for apr; "
+                                                  "APR-BiCA: 5e-4)."),
+    augment: bool = typer.Option(True, help="apr only: SSDA augmentation (virtual sensor motion with the matching "
+                                            "pose); scene-coordinates always trains on moved views."),
+    rft: float = typer.Option(0.0, help="apr only: RFT, share of each trajectory left out, as one random run, per "
+                                        "epoch (PELoc: 0.05)."),
     max_minutes: float = typer.Option(0.0, help="Stop after the epoch that ends past this many minutes (0: none)."),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda."),
-    cache: Path = typer.Option(None, help="Folder of prepared frames (default DATA/cache/apr)."),
+    cache: Path = typer.Option(None, help="Folder of prepared frames (default DATA/cache/scr or DATA/cache/apr)."),
     seed: int = typer.Option(0, help="Random seed."),
     db: Path = typer.Option(None, help="Also attach the trained model to this database."),
 ) -> None:
-    """Train an absolute pose regressor on one map (its poses normalised per map, stored in the checkpoint)."""
-    from lidarplace.models.apr_config import preset as apr_preset
+    """Train a map-free pose model on one map: it answers a scan's pose from the scan alone."""
     from lidarplace.scans.sensor_inference import infer_sensor
     from lidarplace.scans.sequence import open_sequence
-    from lidarplace.training.apr import TrainingConfig, attach_to_database, train_pose_model
+    from lidarplace.training.pose_models import attach_to_database
 
     with _exit_on_bad_input():
+        if method not in METHODS:
+            raise UsageError(f"--method {method!r}: expected one of {', '.join(METHODS)}")
         fields = {}
         if config is not None:
             try:
@@ -197,18 +209,21 @@ def train_pose(
                 raise UsageError(f"the map's sequences come from different sensors ({found}); train one model "
                                  "per sensor")
             sensor = next(iter(found.values()))
-        try:
-            model = apr_preset(preset, **fields, **({} if sensor is None else {"sensor": sensor}))
-        except TypeError as error:
-            raise UsageError(f"{config}: {error}; expected fields of AprConfig") from None
-        if not learning_rate > 0:
+        if sensor is not None:
+            fields["sensor"] = sensor
+        if learning_rate is not None and not learning_rate > 0:
             raise UsageError(f"--learning-rate must be positive, got {learning_rate}")
+        budget = {key: value for key, value in {"epochs": epochs, "learning_rate": learning_rate,
+                                                 "weight_decay": weight_decay}.items() if value is not None}
+        budget.update(batch_size=batch_size, seed=seed, max_minutes=max_minutes, device=device)
         progress, bars = _progress_bars()
         try:
-            regressor = train_pose_model(sequences, out, TrainingConfig(
-                epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay,
-                seed=seed, augment=augment, rft_ratio=rft, max_minutes=max_minutes, device=device, model=model),
-                validation, cache, progress)
+            if method == "apr":
+                regressor, model = _train_apr(sequences, out, validation, preset, fields, budget, augment, rft,
+                                              cache, progress, config)
+            else:
+                regressor, model = _train_scene_coordinates(sequences, out, validation, fields, budget, cache,
+                                                            progress, config)
         finally:
             for bar in bars.values():
                 bar.close()
@@ -221,7 +236,31 @@ def train_pose(
                 check_pose_model_fits(database, regressor)
             attached = str(attach_to_database(out, db))
     info = {key: value for key, value in regressor.info.items() if key != "history"}
-    typer.echo(json.dumps({"out": str(out), "attached": attached, "sensor": model.sensor, **info}))
+    typer.echo(json.dumps({"out": str(out), "method": method, "attached": attached, "sensor": model.sensor, **info}))
+
+
+def _train_apr(sequences, out, validation, preset, fields, budget, augment, rft, cache, progress, config):
+    from lidarplace.models.apr_config import preset as apr_preset
+    from lidarplace.training.apr import TrainingConfig, train_pose_model
+
+    try:
+        model = apr_preset(preset, **fields)
+    except TypeError as error:
+        raise UsageError(f"{config}: {error}; expected fields of AprConfig") from None
+    training = TrainingConfig(**budget, augment=augment, rft_ratio=rft, model=model)
+    return train_pose_model(sequences, out, training, validation, cache, progress), model
+
+
+def _train_scene_coordinates(sequences, out, validation, fields, budget, cache, progress, config):
+    from lidarplace.models.scene_coordinates import ScrConfig
+    from lidarplace.training.scene_coordinates import ScrTrainingConfig, train_scene_coordinates
+
+    try:
+        model = ScrConfig.from_dict(fields)
+    except TypeError as error:
+        raise UsageError(f"{config}: {error}; expected fields of ScrConfig") from None
+    training = ScrTrainingConfig(**budget, model=model)
+    return train_scene_coordinates(sequences, out, training, validation, cache, progress), model
 
 
 def loops(
@@ -266,7 +305,7 @@ def evaluate_pose(
     every: int = typer.Option(1, min=1, help="Use every K-th frame."),
     top: int = typer.Option(5, min=1, help="Places retrieved per query."),
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
-    pose_model: Path = typer.Option(None, help="APR checkpoint folder (default: the database's, if it has one)."),
+    pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
 ) -> None:
     """Protocol `pose`: position and orientation errors of the verified and APR poses over a query session."""
     from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report

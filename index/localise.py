@@ -32,6 +32,7 @@ APR_SEEDED = 2  # places near the APR pose registered
 
 
 class PoseModel(Protocol):
+    method: str  # what answers: "scene-coordinates" or "apr-bica"
     calibrated: bool  # whether predict's confidence is a calibrated probability
     place_hash: str | None  # config hash of the encoder whose descriptor predict can take, if any
 
@@ -48,6 +49,7 @@ class Located:
     apr_pose: np.ndarray | None = None
     apr_confidence: float | None = None
     apr_calibrated: bool = False
+    apr_method: str | None = None
     seconds: dict = field(default_factory=dict)  # describe, search, registration, apr
 
 
@@ -119,7 +121,7 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
     else:
         pose, source, confidence = None, "none", 0.0
     return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence,
-                   pose_model is not None and pose_model.calibrated, seconds)
+                   pose_model is not None and pose_model.calibrated, pose_model and pose_model.method, seconds)
 
 
 def _near_apr(database: PlaceDatabase, encoder: Encoder, description, apr_pose: np.ndarray,
@@ -186,5 +188,5 @@ def located_json(located: Located) -> dict:
             "confidence": round(located.confidence, 4), "calibrated": located.verification.calibrated,
             "apr": None if located.apr_pose is None else
             {"pose": _pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4),
-             "calibrated": located.apr_calibrated},
+             "calibrated": located.apr_calibrated, "method": located.apr_method},
             "seconds": {key: round(value, 4) for key, value in located.seconds.items()}}

@@ -520,6 +520,7 @@ class PoseRegressor:
     normalisation: PoseNormalisation
     info: dict = field(default_factory=dict)
     confidence: ConfidenceModel = ConfidenceModel()
+    method = "apr-bica"
 
     @property
     def calibrated(self) -> bool:

@@ -19,7 +19,7 @@ from lidarplace.service.errors import Conflict, NotFound
 from lidarplace.service.schemas import NAME_PATTERN
 from lidarplace.service.settings import Settings
 
-# where `lidarplace train-pose --db` puts a model (training.apr.DATABASE_FOLDER; named here so that
+# where `lidarplace train-pose --db` puts a model (training.pose_models.DATABASE_FOLDER; named here so that
 # a query of a database without one never loads torch)
 POSE_MODEL_FOLDER = "pose_model"
 
@@ -75,7 +75,7 @@ class Databases:
         return encoder
 
     def pose_model(self, name: str, database: PlaceDatabase):
-        """The absolute pose regressor the database carries (`train-pose --db`), or None; loaded again
+        """The map-free pose model the database carries (`train-pose --db`), or None; loaded again
         when its folder changes."""
         folder = database.path / POSE_MODEL_FOLDER
         stamp = folder.stat().st_mtime_ns if folder.is_dir() else None
@@ -85,7 +85,7 @@ class Databases:
                 return cached[1]
         model = None
         if stamp is not None:
-            from lidarplace.training.apr import load_pose_model  # torch, only where a model is
+            from lidarplace.training.pose_models import load_pose_model  # torch, only where a model is
 
             model = load_pose_model(folder)
         with self._mutex:

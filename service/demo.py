@@ -15,7 +15,7 @@ from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.synthetic import simulate
 from lidarplace.service.settings import Settings
-from lidarplace.training.apr import attach_to_database
+from lidarplace.training.pose_models import attach_to_database
 
 DEMO = "demo"
 WORLD, SEED, SESSIONS, FRAMES, SENSOR = "urban", 7, 2, 10, "hdl64"

@@ -12,6 +12,9 @@ TINY_APR = {"points": 128, "sample_voxel": 0.0, "set_abstraction": [[32, 0.05, 8
             "feature_dim": 32, "range_height": 16, "range_width": 64, "range_channels": [8, 16], "range_blocks": [1, 1],
             "range_points": 1000, "attention_heads": 2, "cross_attention_heads": 2, "head_hidden": 16,
             "place_encoder": "", "scene_coordinates": True}
+# scene-coordinate config fields of a network as small (no place encoder: no descriptor per view)
+TINY_SCR = {"rings": 8, "ring_m": 5.0, "sectors": 16, "width": 8, "dilations": [1, 2], "hidden": 16,
+            "place_encoder": ""}
 
 
 def rotate_yaw(points: np.ndarray, yaw: float) -> np.ndarray:

@@ -25,18 +25,16 @@ from lidarplace.training.apr import (
     STATE,
     Augmentation,
     TrainingConfig,
-    attach_to_database,
     augment,
     augmentation_transform,
-    database_pose_model,
     fit_confidence,
     lateral_view,
-    load_pose_model,
     prepare_sequence,
     rft_frames,
     train_pose_model,
     trajectory_anchors,
 )
+from lidarplace.training.pose_models import attach_to_database, database_pose_model, load_pose_model
 
 TINY = AprConfig(**TINY_APR)
 
@@ -213,7 +211,7 @@ def test_train_keeps_the_best_epoch_resumes_and_saves_load_attach(tmp_path):
     attach_to_database(tmp_path / "apr", tmp_path / "db")
     assert np.allclose(database_pose_model(tmp_path / "db").predict(clouds[0])[0],
                        load_pose_model(tmp_path / "apr").predict(clouds[0])[0], atol=1e-5)
-    with pytest.raises(AprError, match="not an APR checkpoint"):
+    with pytest.raises(AprError, match="not a pose-model checkpoint"):
         load_pose_model(tmp_path / "map")
     (tmp_path / "apr" / "apr.json").write_text("{}")
     with pytest.raises(AprError, match="format"):
@@ -325,11 +323,12 @@ def test_train_pose_command(tmp_path):
     (tmp_path / "tiny.json").write_text(json.dumps(sizes))
     runner = CliRunner()
     common = ["train-pose", "--sequences", str(tmp_path / "map"), "--epochs", "1", "--batch-size", "2",
-              "--config", str(tmp_path / "tiny.json"), "--cache", str(tmp_path / "cache")]
+              "--method", "apr", "--config", str(tmp_path / "tiny.json"), "--cache", str(tmp_path / "cache")]
     result = runner.invoke(app, [*common, "--out", str(tmp_path / "apr")])
     assert result.exit_code == 0, result.output
     answer = json.loads(result.output.splitlines()[-1])
-    assert answer["epochs"] == 1 and answer["sensor"] == "hdl64"  # read from the scans' elevations
+    assert answer["epochs"] == 1 and answer["sensor"] == "hdl64" and answer["method"] == "apr"  # sensor: from the
+    # scans' elevations
     assert (tmp_path / "apr" / "model.safetensors").is_file()
     (tmp_path / "bad.json").write_text(json.dumps({"layers": 3}))
     result = runner.invoke(app, [*common[:-4], "--out", str(tmp_path / "x"), "--config", str(tmp_path / "bad.json"),

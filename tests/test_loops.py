@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_APR
+from conftest import TINY_SCR
 from typer.testing import CliRunner
 
 from lidarplace.clients.cli import app
@@ -102,7 +102,7 @@ def test_loops_and_calibration_refuse_bad_input(world, tmp_path):
 
 def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     root, _ = world
-    (tmp_path / "tiny.json").write_text(json.dumps(TINY_APR))
+    (tmp_path / "tiny.json").write_text(json.dumps(TINY_SCR))
     result = runner.invoke(app, ["train-pose", "--sequences", str(root / "sim" / "00"), "--out", str(tmp_path / "apr"),
                                  "--epochs", "1", "--batch-size", "8", "--cache", str(tmp_path / "cache"),
                                  "--validation", str(root / "sim" / "01"), "--config", str(tmp_path / "tiny.json")])
@@ -118,8 +118,8 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     verified = [p["verification"]["confidence"] for p in answer["places"] if p["verification"]["verified"]]
     assert answer["confidence"] == pytest.approx(max(verified), abs=1e-4)
     assert np.array(answer["apr"]["pose"]).shape == (4, 4) and 0 <= answer["apr"]["confidence"] <= 1
-    assert answer["apr"]["calibrated"]
-    assert json.loads((tmp_path / "apr" / "apr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
+    assert answer["apr"]["calibrated"] and answer["apr"]["method"] == "scene-coordinates"
+    assert json.loads((tmp_path / "apr" / "scr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
 
 
 def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
@@ -128,7 +128,7 @@ def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
     map_poses[:, 0, 3] += 5000.0  # the same drive, 5 km away
     write_sequence(tmp_path / "far", [scan.points for scan in open_sequence(root / "sim" / "00")][:8],
                    map_poses[:8], np.arange(8) * 0.1)
-    (tmp_path / "tiny.json").write_text(json.dumps(TINY_APR))
+    (tmp_path / "tiny.json").write_text(json.dumps(TINY_SCR))
     result = runner.invoke(app, ["train-pose", "--sequences", str(tmp_path / "far"), "--out", str(tmp_path / "apr"),
                                  "--epochs", "1", "--batch-size", "4", "--cache", str(tmp_path / "cache"),
                                  "--sensor", "hdl32", "--config", str(tmp_path / "tiny.json")])

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import TINY_APR
+from conftest import TINY_SCR
 from fastapi.testclient import TestClient
 from test_service_support import street_scan, write_street
 
@@ -383,11 +383,12 @@ def test_learned_encoder_database_needs_no_service_change(service, tmp_path):
 
 
 def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp_path):
-    from lidarplace.models.apr_config import AprConfig
+    from lidarplace.models.scene_coordinates import ScrConfig
     from lidarplace.scans.io import read_scan
     from lidarplace.scans.sequence import write_sequence
     from lidarplace.service.databases import POSE_MODEL_FOLDER
-    from lidarplace.training.apr import DATABASE_FOLDER, TrainingConfig, attach_to_database, train_pose_model
+    from lidarplace.training.pose_models import DATABASE_FOLDER, attach_to_database
+    from lidarplace.training.scene_coordinates import ScrTrainingConfig, train_scene_coordinates
 
     body = (real_data / "kitti00/000094.bin").read_bytes()
     assert filled.post("/v1/databases/k/query", content=body).json()["pose_estimates"]["apr"] is None
@@ -396,14 +397,14 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     poses[:, 0, 3] = frames
     write_sequence(tmp_path / "map", [read_scan(real_data / f"kitti00/{f:06d}.bin").points for f in frames], poses,
                    np.arange(4) * 0.1)
-    train_pose_model([tmp_path / "map"], tmp_path / "apr", TrainingConfig(epochs=1, batch_size=2,
-                                                                          model=AprConfig(**TINY_APR)),
-                     cache_dir=tmp_path / "cache")
-    attach_to_database(tmp_path / "apr", filled.data / "databases" / "k")
+    train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
+        epochs=1, batch_size=2, views=1, cells_per_scan=8, model=ScrConfig.from_dict(TINY_SCR)),
+        cache_dir=tmp_path / "cache")
+    attach_to_database(tmp_path / "scr", filled.data / "databases" / "k")
     result = filled.post("/v1/databases/k/query", content=body).json()
     apr = result["pose_estimates"]["apr"]
     assert apr is not None and 0 < apr["confidence"] <= 1
-    assert apr["method"] == "absolute pose regression, uncalibrated (head agreement)"  # no validation session
+    assert apr["method"] == "scene-coordinates, uncalibrated"  # no validation session
     narrow = read_scan(real_data / "kitti00/000094.bin").points
     narrow = narrow[np.abs(np.arctan2(narrow[:, 1], narrow[:, 0])) < np.radians(30)]  # a 60-degree field of view
     refused = filled.post("/v1/databases/k/query", content=narrow.tobytes())

@@ -75,7 +75,6 @@ from lidarplace.scans.projections import range_image_pixels, range_image_size
 from lidarplace.scans.sequence import open_sequence
 
 WEIGHTS, META, STATE, PLOT = "model.safetensors", "apr.json", "train_state.pt", "validation.png"
-DATABASE_FOLDER = "pose_model"
 CACHE_VERSION = 1
 
 
@@ -372,12 +371,13 @@ def fit_confidence(head_poses: dict[str, np.ndarray], truth: np.ndarray, head: s
     return confidence, {"frames": len(right), "within": int(right.sum())}
 
 
-def _score(errors: dict) -> float:
+def score_errors(errors: dict) -> float:
     """What picks the best epoch: metres and degrees of the medians, added (the targets are 2 m and 2 deg)."""
     return errors["position_median_m"] + errors["orientation_median_deg"]
 
 
-def plot_validation(history: list[dict], path: Path) -> None:
+def plot_validation(history: list[dict], path: Path,
+                    title: str = "APR validation errors per epoch (the answer's pose)") -> None:
     import matplotlib
     import matplotlib.ticker
 
@@ -405,7 +405,7 @@ def plot_validation(history: list[dict], path: Path) -> None:
         axis.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
         axis.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
     figure.legend(loc="lower left", bbox_to_anchor=(0.08, 0.12), fontsize=8)
-    left.set_title("APR validation errors per epoch (the answer's pose)")
+    left.set_title(title)
     left.grid(True, which="both", alpha=0.3)
     figure.tight_layout()
     buffer = io.BytesIO()
@@ -517,7 +517,7 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
                 row["validation_fused"] = validation_errors(poses, truth, "fused")
         row["seconds"] = time.perf_counter() - epoch_started
         history.append(row)
-        score = _score(row["validation"]) if checked is not None else -epoch
+        score = score_errors(row["validation"]) if checked is not None else -epoch
         if best is None or score < best["score"]:
             best = {"epoch": epoch, "score": score}
             _save_weights(net, out)
@@ -574,7 +574,7 @@ def _save_meta(regressor: PoseRegressor, out: Path) -> None:
     write_atomic(out / META, json.dumps(meta, indent=2).encode())
 
 
-def load_pose_model(folder: str | os.PathLike) -> PoseRegressor:
+def load_apr(folder: str | os.PathLike) -> PoseRegressor:
     folder = Path(folder)
     if not (folder / META).is_file() or not (folder / WEIGHTS).is_file():
         raise AprError(f"{folder}: not an APR checkpoint; expected {META} and {WEIGHTS} (from `lidarplace "
@@ -597,18 +597,3 @@ def load_pose_model(folder: str | os.PathLike) -> PoseRegressor:
         raise AprError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} encoder "
                        "(its weights changed since); retrain it with `lidarplace train-pose`")
     return regressor
-
-
-def attach_to_database(checkpoint: str | os.PathLike, database_path: str | os.PathLike) -> Path:
-    """Copy a checkpoint into the database folder, replacing the one there."""
-    load_pose_model(checkpoint)  # refuse a broken checkpoint before touching the database
-    target = Path(database_path) / DATABASE_FOLDER
-    target.mkdir(parents=True, exist_ok=True)
-    for name in (META, WEIGHTS):
-        write_atomic(target / name, (Path(checkpoint) / name).read_bytes())
-    return target
-
-
-def database_pose_model(database_path: str | os.PathLike) -> PoseRegressor | None:
-    folder = Path(database_path) / DATABASE_FOLDER
-    return load_pose_model(folder) if folder.is_dir() else None

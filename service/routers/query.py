@@ -88,8 +88,7 @@ def _apr(located) -> PoseEstimate | None:
     if located.apr_pose is None:
         return None
     return PoseEstimate(pose=pose_list(located.apr_pose), confidence=located.apr_confidence,
-                        method="absolute pose regression, calibrated" if located.apr_calibrated else
-                        "absolute pose regression, uncalibrated (head agreement)")
+                        method=f"{located.apr_method}, {'calibrated' if located.apr_calibrated else 'uncalibrated'}")
 
 
 def _verification(candidate) -> Verification | None:

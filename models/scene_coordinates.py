@@ -1,0 +1,340 @@
+"""Scene-coordinate pose regression: the map-free pose path of PELoc (paper 003 in ../shared/papers), on a polar
+bird's-eye view so that it trains on two CPU cores.
+
+A network predicts, for every occupied cell of the scan's polar BEV grid, where in the world the points of that
+cell are; the pose follows from those correspondences (sensor-frame cell centroid -> predicted world point) by
+RANSAC over two-cell hypotheses of (x, y, yaw) and least-squares rigid fits (Kabsch) of the inliers. Nothing of
+the map is needed at query time: the map is in the weights.
+
+- Input: per polar cell (`rings` rings of `ring_m` metres x `sectors` sectors), log(1 + points / 16) and the
+  highest, lowest and mean z of its points, divided by 4 m.
+- Cell features: a CNN whose 3x3 convolutions wrap around the azimuth (dilations widening the context), plus a
+  learnt embedding of the ring. A yaw of whole sectors rolls the features with the scan, so a cell's features,
+  and so its predicted world position, do not depend on the heading: a road driven the other way needs no
+  training of its own.
+- Place token: the scan's descriptor from the frozen bundled place encoder (`bspr`, rotation-invariant), through
+  a small MLP, joined to every cell's features. It says roughly where the scan is, so the cells only have to say
+  where in that place they are; trained from scratch without it the network stayed at tens of metres
+  (docs/experiments/2026-12-16-scene-coordinates.md).
+- Head: an MLP per cell classifies the world cell (`class_m` metres square, one class per cell of the map that
+  training points fall into) and regresses the offset from that cell's centre and the height (hierarchical
+  scene-coordinate classification, as HSCNet does for images: classes let an ambiguous cell keep two answers
+  apart instead of averaging them).
+- Loss (PELoc eq. 7 on the regressed part): cross-entropy of the world cell plus `offset_weight` times the L1
+  of the offset (in cells) and height (in 10 m).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lidarplace.models.apr import PoseNormalisation, place_descriptors, place_encoder, rigid_fit
+from lidarplace.models.apr_config import AprError
+from lidarplace.scans.sensor_inference import scan_mismatch
+from lidarplace.scans.sensors import get_sensor
+
+
+@dataclass(frozen=True)
+class ScrConfig:
+    sensor: str = "hdl64"
+    rings: int = 24
+    ring_m: float = 2.0  # 24 rings of 2 m: 48 m around the sensor
+    sectors: int = 96
+    z_range: tuple = (-4.0, 12.0)  # metres in the sensor frame; points outside are left out
+    width: int = 48
+    dilations: tuple = (1, 1, 2, 4, 8, 1)
+    hidden: int = 256
+    place_encoder: str = "bspr"
+    place_dim: int = 256
+    place_width: int = 128
+    class_m: float = 8.0
+    classes: int = 0  # set from the map at training
+    min_points: int = 2  # a cell with fewer points gives no correspondence
+    inlier_m: float = 1.5
+    hypotheses: int = 256
+
+    def __post_init__(self):
+        get_sensor(self.sensor)
+        if self.rings <= 0 or self.sectors <= 0 or not self.ring_m > 0 or not self.class_m > 0:
+            raise AprError("rings, sectors, ring_m and class_m must be positive")
+        if self.place_encoder and self.place_dim <= 0:
+            raise AprError("a place encoder needs place_dim > 0")
+
+    def as_dict(self) -> dict:
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ScrConfig:
+        return cls(**{key: tuple(value) if isinstance(value, list) else value for key, value in values.items()})
+
+
+def polar_cells(points: np.ndarray, config: ScrConfig) -> np.ndarray:
+    """The polar cell (ring * sectors + sector) of every point, -1 outside the grid or the height range."""
+    ring = np.floor(np.hypot(points[:, 0], points[:, 1]) / config.ring_m).astype(np.int64)
+    sector = np.floor((np.arctan2(points[:, 1], points[:, 0]) + np.pi) / (2 * np.pi) * config.sectors)
+    sector = sector.astype(np.int64) % config.sectors
+    inside = (ring < config.rings) & (points[:, 2] > config.z_range[0]) & (points[:, 2] < config.z_range[1])
+    return np.where(inside, ring * config.sectors + sector, -1)
+
+
+def polar_input(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> np.ndarray:
+    """(4, rings, sectors) float32: log(1 + count / 16), highest, lowest and mean z / 4 m (0 where empty)."""
+    size = config.rings * config.sectors
+    inside = cells >= 0
+    cell, z = cells[inside], points[inside, 2].astype(np.float64)
+    count = np.bincount(cell, minlength=size)
+    highest = np.full(size, -np.inf)
+    np.maximum.at(highest, cell, z)
+    lowest = np.full(size, np.inf)
+    np.minimum.at(lowest, cell, z)
+    occupied = count > 0
+    mean = np.bincount(cell, weights=z, minlength=size) / np.maximum(count, 1)
+    image = np.stack([np.log1p(count / 16.0), np.where(occupied, highest, 0.0) / 4.0,
+                      np.where(occupied, lowest, 0.0) / 4.0, np.where(occupied, mean, 0.0) / 4.0])
+    return image.reshape(4, config.rings, config.sectors).astype(np.float32)
+
+
+def cell_centroids(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(cells, 3) mean of the points of every cell and (cells,) their counts."""
+    size = config.rings * config.sectors
+    inside = cells >= 0
+    cell = cells[inside]
+    count = np.bincount(cell, minlength=size)
+    sums = np.stack([np.bincount(cell, weights=points[inside, k], minlength=size) for k in range(3)], axis=1)
+    return sums / np.maximum(count, 1)[:, None], count
+
+
+@dataclass(frozen=True)
+class WorldCells:
+    """The classes: squares of `size` metres of the world plane that training points fell into."""
+
+    origin: tuple  # world (x, y) of the corner of square (0, 0)
+    size: float
+    columns: int
+    keys: tuple  # row * columns + column of each class, ascending
+
+    @classmethod
+    def of(cls, world_xy: np.ndarray, size: float) -> WorldCells:
+        origin = world_xy.min(axis=0) - size
+        index = np.floor((world_xy - origin) / size).astype(np.int64)
+        columns = int(index[:, 1].max()) + 2
+        keys = np.unique(index[:, 0] * columns + index[:, 1])
+        return cls(tuple(float(v) for v in origin), float(size), columns, tuple(int(k) for k in keys))
+
+    @functools.cached_property
+    def centres(self) -> np.ndarray:
+        keys = np.asarray(self.keys)
+        return np.column_stack([keys // self.columns + 0.5, keys % self.columns + 0.5]) * self.size + self.origin
+
+    def labels(self, world_xy: np.ndarray) -> np.ndarray:
+        """The class of each (..., 2) world point, -1 where no training point fell."""
+        index = np.floor((world_xy - np.asarray(self.origin)) / self.size).astype(np.int64)
+        key = index[..., 0] * self.columns + index[..., 1]
+        keys = np.asarray(self.keys)
+        position = np.clip(np.searchsorted(keys, key), 0, len(keys) - 1)
+        valid = (index[..., 1] >= 0) & (index[..., 1] < self.columns) & (keys[position] == key)
+        return np.where(valid, position, -1)
+
+
+class CircularConv(nn.Module):
+    """3x3 convolution over (ring, sector) features: circular padding along sectors, zeros along rings."""
+
+    def __init__(self, in_channels: int, out_channels: int, dilation: int = 1):
+        super().__init__()
+        self.dilation = dilation
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, dilation=dilation, bias=False)
+        self.norm = nn.BatchNorm2d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d = self.dilation
+        x = F.pad(F.pad(x, (d, d, 0, 0), mode="circular"), (0, 0, d, d))
+        return F.relu(self.norm(self.conv(x)))
+
+
+class SceneCoordinateNet(nn.Module):
+    def __init__(self, config: ScrConfig):
+        super().__init__()
+        if config.classes <= 0:
+            raise AprError("a scene-coordinate network needs its map's classes (config.classes > 0)")
+        self.config = config
+        width = config.width
+        self.cnn = nn.Sequential(*(CircularConv(4 if i == 0 else width, width, d)
+                                   for i, d in enumerate(config.dilations)))
+        self.ring = nn.Parameter(torch.zeros(1, width, config.rings, 1))
+        place = config.place_width if config.place_encoder else 0
+        self.place = nn.Sequential(nn.Linear(config.place_dim, 256), nn.ReLU(), nn.Linear(256, place)) \
+            if place else None
+        self.head = nn.Sequential(nn.Linear(width + place, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU(),
+                                  nn.Linear(config.hidden, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU())
+        self.classify = nn.Linear(config.hidden, config.classes)
+        self.offset = nn.Linear(config.hidden, 3)
+
+    def forward(self, image: torch.Tensor, place: torch.Tensor | None, cells: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Class logits (B, K, classes) and offsets (B, K, 3) of the cells (B, K) of each polar image."""
+        features = (self.cnn(image) + self.ring).flatten(2)
+        features = torch.gather(features, 2, cells[:, None, :].expand(-1, features.shape[1], -1)).transpose(1, 2)
+        if self.place is not None:
+            token = self.place(place)[:, None, :].expand(-1, features.shape[1], -1)
+            features = torch.cat([features, token], dim=2)
+        hidden = self.head(features)
+        return self.classify(hidden), self.offset(hidden)
+
+
+OFFSET_HEIGHT_M = 10.0  # the height is regressed in units of 10 m
+
+
+def offset_targets(world: np.ndarray, labels: np.ndarray, classes: WorldCells) -> np.ndarray:
+    """(..., 3): the offset of each world point from its class centre in class widths, and its height / 10 m."""
+    centres = classes.centres[np.maximum(labels, 0)]
+    return np.concatenate([(world[..., :2] - centres) / classes.size, world[..., 2:] / OFFSET_HEIGHT_M], axis=-1)
+
+
+def world_points(logits: torch.Tensor, offsets: torch.Tensor, classes: WorldCells) -> np.ndarray:
+    """(K, 3) world coordinates from one scan's class logits (K, classes) and offsets (K, 3)."""
+    label = logits.argmax(dim=1).cpu().numpy()
+    offset = offsets.cpu().numpy().astype(np.float64)
+    return np.column_stack([classes.centres[label] + offset[:, :2] * classes.size, offset[:, 2] * OFFSET_HEIGHT_M])
+
+
+def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: np.random.Generator
+               ) -> tuple[np.ndarray, int]:
+    """world_T_sensor from (N, 3) sensor-frame points and their predicted world points: the (x, y, yaw) of two
+    correspondences, drawn `hypotheses` times, scores the correspondences within `inlier_m` in the plane; the
+    best hypothesis's inliers are fitted rigidly in 3-D, twice. Returns the pose and its inlier count."""
+    count = len(source)
+    if count < 3:
+        return np.eye(4), 0
+    pairs = rng.integers(0, count, size=(config.hypotheses, 2))
+    a, b = source[pairs[:, 0], :2], source[pairs[:, 1], :2]
+    world_a, world_b = target[pairs[:, 0], :2], target[pairs[:, 1], :2]
+    yaw = (np.arctan2(*(world_b - world_a).T[::-1]) - np.arctan2(*(b - a).T[::-1]))
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    rotations = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], axis=1)
+    translations = world_a - np.einsum("hij,hj->hi", rotations, a)
+    moved = np.einsum("hij,nj->hni", rotations, source[:, :2]) + translations[:, None]
+    inliers = np.linalg.norm(moved - target[None, :, :2], axis=2) < config.inlier_m
+    chosen = inliers[inliers.sum(axis=1).argmax()]
+    if chosen.sum() < 3:
+        return np.eye(4), int(chosen.sum())
+    pose = rigid_fit(source[chosen], target[chosen])
+    for _ in range(2):
+        refitted = np.linalg.norm(source @ pose[:3, :3].T + pose[:3, 3] - target, axis=1) < config.inlier_m
+        if refitted.sum() < 3:
+            break
+        chosen, pose = refitted, rigid_fit(source[refitted], target[refitted])
+    return pose, int(chosen.sum())
+
+
+@dataclass(frozen=True)
+class InlierConfidence:
+    """The probability that the pose is within `position_m` and `orientation_deg` of the truth, from the RANSAC
+    fit: a logistic model of log(1 + inliers) and log(1 + outliers), fitted on a validation session
+    (`lidarplace.training.scene_coordinates`). Uncalibrated, it is the share of inliers."""
+
+    coefficients: tuple = ()  # (bias, inlier weight, outlier weight)
+    position_m: float = 2.0
+    orientation_deg: float = 5.0
+
+    @property
+    def calibrated(self) -> bool:
+        return len(self.coefficients) == 3
+
+    def __call__(self, inliers: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        inliers, cells = np.asarray(inliers, np.float64), np.asarray(cells, np.float64)
+        if not self.calibrated:
+            return inliers / np.maximum(cells, 1.0)
+        features = np.log1p(np.column_stack([inliers, cells - inliers]))
+        return 1.0 / (1.0 + np.exp(-(self.coefficients[0] + features @ np.asarray(self.coefficients[1:]))))
+
+
+@dataclass
+class SceneCoordinatePrediction:
+    poses: np.ndarray  # (B, 4, 4) world_T_sensor
+    inliers: np.ndarray  # (B,)
+    cells: np.ndarray  # (B,) cells that gave a correspondence
+
+
+@dataclass
+class SceneCoordinateRegressor:
+    """A trained scene-coordinate network with its classes and confidence: `predict(points) -> (world_T_query,
+    confidence)`, the interface of `lidarplace.models.apr.PoseRegressor`."""
+
+    net: SceneCoordinateNet
+    classes: WorldCells
+    normalisation: PoseNormalisation  # the map box the training poses span (for refusing another map)
+    info: dict = field(default_factory=dict)
+    confidence: InlierConfidence = InlierConfidence()
+    method = "scene-coordinates"
+
+    @property
+    def config(self) -> ScrConfig:
+        return self.net.config
+
+    @property
+    def calibrated(self) -> bool:
+        return self.confidence.calibrated
+
+    @functools.cached_property
+    def place_hash(self) -> str | None:
+        name = self.config.place_encoder
+        return place_encoder(name).config_hash if name else None
+
+    def correspondences(self, images: np.ndarray, places: np.ndarray | None, centroids: np.ndarray,
+                        counts: np.ndarray, seed: int = 0) -> SceneCoordinatePrediction:
+        """Poses from prepared inputs: (B, 4, R, S) polar images, (B, place_dim) descriptors, (B, R*S, 3) cell
+        centroids and (B, R*S) counts."""
+        rng = np.random.default_rng(seed)
+        device = next(self.net.parameters()).device
+        poses, inliers, used = [], [], []
+        self.net.eval()
+        with torch.no_grad():
+            for index in range(len(images)):
+                cells = np.flatnonzero(counts[index] >= self.config.min_points)
+                place = None if places is None else torch.as_tensor(places[index:index + 1], device=device)
+                logits, offsets = self.net(torch.as_tensor(images[index:index + 1], device=device), place,
+                                           torch.as_tensor(cells, device=device)[None])
+                world = world_points(logits[0], offsets[0], self.classes)
+                pose, count = solve_pose(centroids[index][cells], world, self.config, rng)
+                poses.append(pose)
+                inliers.append(count)
+                used.append(len(cells))
+        return SceneCoordinatePrediction(np.stack(poses), np.asarray(inliers), np.asarray(used))
+
+    def predict_batch(self, clouds: list[np.ndarray], places: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The poses and confidences of several scans; a scan its sensor profile cannot have seen is refused."""
+        profile = get_sensor(self.config.sensor)
+        inputs = []
+        for cloud in clouds:
+            cloud = np.asarray(cloud)
+            if cloud.ndim != 2 or cloud.shape[1] < 3 or not len(cloud):
+                raise AprError(f"expected a non-empty (N, 3) cloud, got shape {cloud.shape}")
+            problem = scan_mismatch(cloud[::4] if len(cloud) >= 4000 else cloud, profile)
+            if problem is not None:
+                raise AprError(f"the scan does not look like one of the pose model's sensor ({self.config.sensor}): "
+                               f"{problem}; expected a scan from the sensor the model was trained on")
+            inputs.append(prepare_scan(cloud[:, :3], self.config))
+        if places is None:
+            places = place_descriptors([np.asarray(c) for c in clouds], self.config)
+        prediction = self.correspondences(np.stack([i[0] for i in inputs]), places,
+                                          np.stack([i[1] for i in inputs]), np.stack([i[2] for i in inputs]))
+        return prediction.poses, self.confidence(prediction.inliers, prediction.cells)
+
+    def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        poses, confidence = self.predict_batch([points], None if place is None else np.asarray(place)[None])
+        return poses[0], float(confidence[0])
+
+
+def prepare_scan(points: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A sensor-frame scan's polar image, cell centroids and cell counts."""
+    points = np.asarray(points, np.float32)[:, :3]
+    cells = polar_cells(points, config)
+    centroids, counts = cell_centroids(points, cells, config)
+    return polar_input(points, cells, config), centroids.astype(np.float32), counts

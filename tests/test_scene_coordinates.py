@@ -1,0 +1,144 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import TINY_SCR
+from test_apr import _cloud, _map, _pose
+
+from lidarplace.models.apr_config import AprError
+from lidarplace.models.scene_coordinates import (
+    SceneCoordinateNet,
+    ScrConfig,
+    WorldCells,
+    polar_cells,
+    polar_input,
+    solve_pose,
+)
+from lidarplace.scans.preprocess import transform_points
+from lidarplace.training.pose_models import attach_to_database, database_pose_model, load_pose_model
+from lidarplace.training.scene_coordinates import (
+    META,
+    PLOT,
+    STATE,
+    ScrTrainingConfig,
+    prepare_views,
+    train_scene_coordinates,
+)
+
+TINY = ScrConfig.from_dict(TINY_SCR)
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+
+
+def _yaw(points: np.ndarray, yaw: float) -> np.ndarray:
+    rotation = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    return (points[:, :3] @ rotation.T).astype(np.float32)
+
+
+def test_a_yaw_of_whole_sectors_rolls_the_polar_image_and_the_networks_cells_with_it():
+    config = ScrConfig(**{**TINY.as_dict(), "classes": 5})
+    points = _cloud(0, 4000)[:, :3]
+    turned = _yaw(points, 3 * 2 * np.pi / config.sectors)
+    image = polar_input(points, polar_cells(points, config), config)
+    rolled = polar_input(turned, polar_cells(turned, config), config)
+    changed = np.abs(np.roll(image, 3, axis=2) - rolled).max(axis=0) > 1e-4
+    assert changed.mean() < 0.02  # a few points at sector edges move to the next sector
+    net = SceneCoordinateNet(config).eval()
+    cells = torch.arange(config.rings * config.sectors)[None]
+    with torch.no_grad():
+        logits, offsets = net(torch.from_numpy(image)[None], None, cells)
+        logits_rolled, _ = net(torch.from_numpy(np.roll(image, 3, axis=2))[None], None, cells)
+    moved = logits.reshape(config.rings, config.sectors, -1).roll(3, dims=1).reshape(1, -1, config.classes)
+    assert torch.allclose(moved, logits_rolled, atol=1e-4)
+    assert offsets.shape == (1, config.rings * config.sectors, 3)
+
+
+def test_world_cells_label_the_squares_training_points_fell_into():
+    classes = WorldCells.of(np.array([[0.5, 0.5], [9.0, 0.2], [20.0, 30.0]]), 8.0)
+    labels = classes.labels(np.array([[1.0, 1.0], [9.5, 1.0], [20.5, 31.0], [100.0, 100.0], [-50.0, 0.0]]))
+    assert labels[3] == -1 and labels[4] == -1 and len(set(labels[:3])) == 3
+    assert np.all(np.abs(classes.centres[labels[:3]] - [[1.0, 1.0], [9.5, 1.0], [20.5, 31.0]]) <= 4.0)
+
+
+def test_pose_is_solved_from_correspondences_with_outliers():
+    rng = np.random.default_rng(0)
+    source = rng.uniform(-40, 40, (400, 3))
+    truth = _pose(120.0, -35.0, 2.5)
+    target = transform_points(source, truth)[:, :3] + rng.normal(0, 0.2, (400, 3))
+    wrong = rng.random(400) < 0.6
+    target[wrong] = rng.uniform(-200, 200, (wrong.sum(), 3))
+    pose, inliers = solve_pose(source, target, TINY, rng)
+    assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.2
+    assert np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1))) < 0.5
+    assert abs(inliers - (~wrong).sum()) < 20
+    assert solve_pose(source[:2], target[:2], TINY, rng)[1] == 0
+
+
+def test_moved_views_keep_their_points_where_they_are_in_the_world(tmp_path):
+    _, poses = _map(tmp_path / "map", 2)
+    config = ScrTrainingConfig(views=3, model=TINY)
+    views = prepare_views(tmp_path / "map", config, True, tmp_path / "cache")
+    assert len(views.images) == 6 and views.places is None
+    for view in range(6):
+        occupied = views.counts[view] > 0
+        world = transform_points(views.centroids[view][occupied], views.poses[view])[:, :3]
+        assert np.allclose(world, views.world[view][occupied], atol=1e-3)
+    assert not np.allclose(views.poses[0], poses[0])
+    again = prepare_views(tmp_path / "map", config, True, tmp_path / "cache")
+    assert np.array_equal(again.images, views.images) and len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    driven = prepare_views(tmp_path / "map", config, False, tmp_path / "cache")
+    assert np.allclose(driven.poses, poses)
+
+
+def test_train_keeps_the_best_epoch_resumes_saves_loads_and_attaches(tmp_path):
+    clouds, _ = _map(tmp_path / "map")
+    _map(tmp_path / "val")
+    config = ScrTrainingConfig(epochs=2, batch_size=4, views=2, cells_per_scan=16, model=TINY)
+    cache = tmp_path / "cache"
+    model = train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", config, tmp_path / "val", cache)
+    history = model.info["history"]
+    assert model.info["epochs"] == 2 and np.isfinite(history[-1]["loss"])
+    best = min(history, key=lambda r: r["validation"]["position_median_m"] + r["validation"]["orientation_median_deg"])
+    assert model.info["best_epoch"] == best["epoch"] and model.calibrated
+    assert (tmp_path / "scr" / PLOT).stat().st_size > 1000 and (tmp_path / "scr" / STATE).is_file()
+    pose, confidence = model.predict(clouds[0])
+    assert pose.shape == (4, 4) and 0.0 <= confidence <= 1.0
+    loaded = load_pose_model(tmp_path / "scr")
+    assert loaded.method == "scene-coordinates" and np.allclose(loaded.predict(clouds[0])[0], pose, atol=1e-5)
+
+    resumed = train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
+        epochs=3, batch_size=4, views=2, cells_per_scan=16, model=TINY), tmp_path / "val", cache)
+    assert [row["epoch"] for row in resumed.info["history"]] == [1, 2, 3]
+    assert resumed.info["history"][:2] == history
+    with pytest.raises(AprError, match="other training options"):
+        train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
+            epochs=3, batch_size=3, views=2, cells_per_scan=16, model=TINY), tmp_path / "val", cache)
+
+    attach_to_database(tmp_path / "scr", tmp_path / "db")
+    assert database_pose_model(tmp_path / "db").method == "scene-coordinates"
+    meta = json.loads((tmp_path / "scr" / META).read_text())
+    (tmp_path / "scr" / META).write_text(json.dumps({**meta, "format": "lidarplace-scr/0"}))
+    with pytest.raises(AprError, match="format"):
+        load_pose_model(tmp_path / "scr")
+
+
+def test_bad_scans_and_configs_are_refused(tmp_path):
+    _map(tmp_path / "map", 4)
+    model = train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
+        epochs=1, batch_size=4, views=1, cells_per_scan=8, model=TINY), cache_dir=tmp_path / "cache")
+    with pytest.raises(AprError, match="non-empty"):
+        model.predict(np.zeros((0, 4), np.float32))
+    cube = np.random.default_rng(0).uniform(-20, 20, (5000, 3)).astype(np.float32)
+    with pytest.raises(AprError, match="does not look like one of the pose model's sensor"):
+        model.predict(cube)
+    assert not model.calibrated  # no validation session: the confidence is the inlier share
+    with pytest.raises(AprError, match="positive"):
+        ScrConfig(rings=0)
+    with pytest.raises(AprError, match="views"):
+        ScrTrainingConfig(views=0).check()
+    with pytest.raises(AprError, match="classes"):
+        SceneCoordinateNet(TINY)

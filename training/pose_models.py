@@ -1,0 +1,49 @@
+"""A map's pose model on disk, of either kind: an APR (`apr.json`, `lidarplace.training.apr`) or a
+scene-coordinate model (`scr.json`, `lidarplace.training.scene_coordinates`), each beside its
+`model.safetensors`; and the copy a database carries in `<database>/pose_model/`."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from lidarplace.models.apr import PoseRegressor
+from lidarplace.models.apr_config import AprError
+from lidarplace.models.scene_coordinates import SceneCoordinateRegressor
+from lidarplace.scans.io import write_atomic
+from lidarplace.training import apr, scene_coordinates
+
+DATABASE_FOLDER = "pose_model"
+WEIGHTS = "model.safetensors"
+METAS = (apr.META, scene_coordinates.META)
+
+PoseModel = PoseRegressor | SceneCoordinateRegressor
+
+
+def load_pose_model(folder: str | os.PathLike) -> PoseModel:
+    folder = Path(folder)
+    if not (folder / WEIGHTS).is_file() or not any((folder / meta).is_file() for meta in METAS):
+        raise AprError(f"{folder}: not a pose-model checkpoint; expected {WEIGHTS} and {' or '.join(METAS)} "
+                       "(from `lidarplace train-pose`)")
+    if (folder / scene_coordinates.META).is_file():
+        return scene_coordinates.load_scene_coordinates(folder)
+    return apr.load_apr(folder)
+
+
+def attach_to_database(checkpoint: str | os.PathLike, database_path: str | os.PathLike) -> Path:
+    """Copy a checkpoint into the database folder, replacing the one there (of either kind)."""
+    load_pose_model(checkpoint)  # refuse a broken checkpoint before touching the database
+    source, target = Path(checkpoint), Path(database_path) / DATABASE_FOLDER
+    target.mkdir(parents=True, exist_ok=True)
+    meta = next(name for name in (scene_coordinates.META, apr.META) if (source / name).is_file())
+    write_atomic(target / WEIGHTS, (source / WEIGHTS).read_bytes())
+    for other in METAS:
+        if other != meta:
+            (target / other).unlink(missing_ok=True)
+    write_atomic(target / meta, (source / meta).read_bytes())
+    return target
+
+
+def database_pose_model(database_path: str | os.PathLike) -> PoseModel | None:
+    folder = Path(database_path) / DATABASE_FOLDER
+    return load_pose_model(folder) if folder.is_dir() else None

@@ -1,0 +1,361 @@
+"""Training the scene-coordinate pose model (`lidarplace.models.scene_coordinates`) on one map.
+
+Preparation (`prepare_views`, cached in `cache_dir` under a key of the sequence and the preparation settings):
+every frame of a training sequence is seen from `views` virtual sensors, each moved from the driven one by a
+random yaw (any heading), a translation of up to `translation` metres in the plane and a random dropout of up to
+`dropout` of the points (PELoc's SSDA; the lateral part stands in for its LTI). A moved sensor sees T^-1 p, while
+the world coordinates of every point stay what they were, so the targets are exact. Each view is reduced once to
+its polar image, its cells' world and sensor-frame centroids and counts, and its place descriptor (the frozen
+place encoder run on the moved cloud); validation frames are prepared as driven. The place encoder dominates
+preparation (one descriptor a view).
+
+Each epoch is one pass over the cached views in random order at a learning rate that falls along a cosine over
+the epochs; each step trains on `cells_per_scan` occupied cells of every scan in the batch. After each epoch the
+pose of every validation frame is solved; the best epoch by median position (m) plus orientation (deg) error is
+kept. `train_state.pt` holds what resuming needs, written after every epoch. At the end the confidence is fitted
+on the validation session.
+
+Checkpoint folder: `model.safetensors` and `scr.json` (config, classes, map box, confidence, training record);
+`validation.png` plots the validation errors per epoch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load as load_tensors
+from safetensors.torch import save as save_tensors
+
+from lidarplace.models.apr import PoseNormalisation, place_descriptors, place_encoder
+from lidarplace.models.apr_config import AprError
+from lidarplace.models.scene_coordinates import (
+    InlierConfidence,
+    SceneCoordinateNet,
+    SceneCoordinateRegressor,
+    ScrConfig,
+    WorldCells,
+    cell_centroids,
+    offset_targets,
+    polar_cells,
+    polar_input,
+)
+from lidarplace.scans.io import write_atomic
+from lidarplace.scans.poses import pose_errors
+from lidarplace.scans.sequence import open_sequence
+from lidarplace.training.apr import error_summary, plot_validation, score_errors
+
+WEIGHTS, META, STATE, PLOT = "model.safetensors", "scr.json", "train_state.pt", "validation.png"
+FORMAT = "lidarplace-scr/1"
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ScrTrainingConfig:
+    epochs: int = 12
+    batch_size: int = 16
+    learning_rate: float = 1e-3  # the peak of the cosine schedule
+    weight_decay: float = 1e-4
+    seed: int = 0
+    views: int = 8  # virtual sensors per training frame
+    translation: float = 4.0  # metres, uniform in +-value on x and y
+    dropout: float = 0.3  # each view drops a uniform share in [0, dropout] of its points
+    cells_per_scan: int = 256
+    offset_weight: float = 5.0
+    max_minutes: float = 0.0  # stop after the first epoch that ends past this wall time (0: no limit)
+    device: str = "cpu"
+    model: ScrConfig = ScrConfig()
+
+    def check(self) -> None:
+        if self.epochs < 1 or self.batch_size < 2 or not self.learning_rate > 0 or self.weight_decay < 0:
+            raise AprError("epochs must be positive, the batch at least 2, the learning rate positive and the "
+                           "weight decay at least 0")
+        if self.views < 1 or self.cells_per_scan < 1 or self.translation < 0 or not 0 <= self.dropout < 1:
+            raise AprError("views and cells_per_scan must be positive, translation at least 0, dropout in [0, 1)")
+        if self.max_minutes < 0:
+            raise AprError("max_minutes must be at least 0")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise AprError(f"device {self.device!r}: this torch build sees no CUDA device; use --device cpu")
+
+
+@dataclass
+class PreparedScans:
+    images: np.ndarray  # (V, 4, R, S) float16
+    world: np.ndarray  # (V, R*S, 3) float32 world centroid of each cell
+    centroids: np.ndarray  # (V, R*S, 3) float32 sensor-frame centroid of each cell
+    counts: np.ndarray  # (V, R*S) uint16
+    places: np.ndarray | None  # (V, place_dim) float32
+    poses: np.ndarray  # (V, 4, 4) world_T_sensor of each view
+    frames: np.ndarray  # (V,) frame index in the sequence
+
+    def save(self, path: Path) -> None:
+        arrays = {key: value for key, value in asdict(self).items() if value is not None}
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        write_atomic(path, buffer.getvalue())
+
+    @classmethod
+    def load(cls, path: Path) -> PreparedScans:
+        with np.load(path) as data:
+            return cls(**{name: data[name] if name in data else None for name in cls.__dataclass_fields__})
+
+    @classmethod
+    def concatenate(cls, parts: list[PreparedScans]) -> PreparedScans:
+        return cls(**{name: None if getattr(parts[0], name) is None else
+                      np.concatenate([getattr(p, name) for p in parts]) for name in cls.__dataclass_fields__})
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("LIDARPLACE_DATA", "var")) / "cache" / "scr"
+
+
+def _yaw_and_shift(rng: np.random.Generator, config: ScrTrainingConfig) -> np.ndarray:
+    """A random sensor motion T (4x4, a yaw and a planar shift): the moved sensor's pose is pose @ T."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    transform = np.eye(4)
+    transform[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    transform[:2, 3] = rng.uniform(-config.translation, config.translation, size=2)
+    return transform
+
+
+def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented: bool,
+                  cache_dir: str | os.PathLike | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> PreparedScans:
+    """The cached views of a sequence with poses (`views` moved ones per frame when `augmented`, else the
+    driven frames), prepared now where the cache lacks them."""
+    path = Path(path)
+    sequence = open_sequence(path)
+    if sequence.poses is None:
+        raise AprError(f"{path}: has no poses; pose-model training and validation need one pose per frame")
+    model = config.model
+    views = config.views if augmented else 1
+    settings = {"version": CACHE_VERSION, "path": str(path.resolve()), "frames": sequence.frames,
+                "rings": model.rings, "ring_m": model.ring_m, "sectors": model.sectors, "z_range": list(model.z_range),
+                "place_encoder": model.place_encoder and place_encoder(model.place_encoder).config_hash,
+                "augmented": augmented and {"views": views, "translation": config.translation,
+                                            "dropout": config.dropout, "seed": config.seed}}
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
+    digest.update(np.ascontiguousarray(sequence.poses, np.float64).tobytes())
+    file = Path(cache_dir or default_cache_dir()) / f"{path.name}-scr-{digest.hexdigest()[:20]}.npz"
+    if file.is_file():
+        return PreparedScans.load(file)
+    rng = np.random.default_rng(config.seed)
+    parts = {name: [] for name in PreparedScans.__dataclass_fields__}
+    for frame in range(len(sequence)):
+        cloud = np.asarray(sequence.read(frame).points[:, :3], np.float32)
+        pose = sequence.poses[frame]
+        world = cloud @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
+        moved_clouds = []
+        for _ in range(views):
+            transform = _yaw_and_shift(rng, config) if augmented else np.eye(4)
+            kept = rng.random(len(cloud)) >= rng.uniform(0.0, config.dropout) if augmented else slice(None)
+            inverse = np.linalg.inv(transform).astype(np.float32)
+            moved = cloud[kept] @ inverse[:3, :3].T + inverse[:3, 3]
+            cells = polar_cells(moved, model)
+            centroids, counts = cell_centroids(moved, cells, model)
+            moved_clouds.append(moved)
+            parts["images"].append(polar_input(moved, cells, model).astype(np.float16))
+            parts["world"].append(cell_centroids(world[kept], cells, model)[0].astype(np.float32))
+            parts["centroids"].append(centroids.astype(np.float32))
+            parts["counts"].append(np.minimum(counts, 65535).astype(np.uint16))
+            parts["poses"].append(pose @ transform)
+            parts["frames"].append(frame)
+        if model.place_encoder:
+            parts["places"].append(place_descriptors(moved_clouds, model))
+        if progress is not None:
+            progress(frame + 1, len(sequence))
+    prepared = PreparedScans(**{name: np.concatenate(values) if name == "places" and values else
+                                (np.stack(values) if values else None) for name, values in parts.items()})
+    prepared.save(file)
+    return prepared
+
+
+def _record(config: ScrTrainingConfig) -> dict:
+    record = json.loads(json.dumps(asdict(config)))
+    for budget in ("epochs", "max_minutes", "device"):  # a resumed run may change these
+        record.pop(budget)
+    return record
+
+
+def _labels(prepared: PreparedScans, classes: WorldCells, config: ScrConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(V, R*S) class of every cell (-1 where it gives no correspondence) and (V, R*S, 3) offset targets."""
+    labels = np.where(prepared.counts >= config.min_points, classes.labels(prepared.world[..., :2]), -1)
+    return labels.astype(np.int64), offset_targets(prepared.world, labels, classes).astype(np.float32)
+
+
+def _solve(regressor: SceneCoordinateRegressor, prepared: PreparedScans):
+    places = None if prepared.places is None else prepared.places
+    return regressor.correspondences(prepared.images.astype(np.float32), places, prepared.centroids,
+                                     prepared.counts)
+
+
+def fit_inlier_confidence(inliers: np.ndarray, cells: np.ndarray, right: np.ndarray, position_m: float = 2.0,
+                          orientation_deg: float = 5.0) -> InlierConfidence:
+    """A logistic model of whether a pose is within the tolerances (`right`), from its RANSAC inliers."""
+    from sklearn.linear_model import LogisticRegression
+
+    if right.all() or not right.any():  # one class: the share, shrunk towards 1/2, whatever the inliers
+        share = (right.sum() + 1.0) / (len(right) + 2.0)
+        return InlierConfidence((float(np.log(share / (1.0 - share))), 0.0, 0.0), position_m, orientation_deg)
+    features = np.log1p(np.column_stack([inliers, cells - inliers]).astype(np.float64))
+    model = LogisticRegression(C=10.0).fit(features, right)
+    return InlierConfidence((float(model.intercept_[0]), *(float(w) for w in model.coef_[0])), position_m,
+                            orientation_deg)
+
+
+def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | os.PathLike,
+                            config: ScrTrainingConfig = ScrTrainingConfig(),
+                            validation: str | os.PathLike | None = None,
+                            cache_dir: str | os.PathLike | None = None,
+                            progress: Callable[[str, int, int, dict], None] | None = None
+                            ) -> SceneCoordinateRegressor:
+    """Train a scene-coordinate pose model on the sequences of one map; keep the weights with the lowest
+    validation errors (else the last), fit the confidence on the validation session, save all to `out` and
+    return it. A run whose `train_state.pt` is in `out` resumes from its last finished epoch.
+
+    `progress(stage, done, total, stats)` is called while preparing ("prepare") and after each step ("train")."""
+    config.check()
+    if not sequence_paths:
+        raise AprError("no map sequences to train on")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def prepare(path, augmented):
+        return prepare_views(path, config, augmented, cache_dir,
+                             None if progress is None else lambda d, t: progress("prepare", d, t, {}))
+
+    views = PreparedScans.concatenate([prepare(path, True) for path in sequence_paths])
+    checked = prepare(validation, False) if validation is not None else None
+    occupied = views.counts >= config.model.min_points
+    classes = WorldCells.of(views.world[occupied][:, :2].astype(np.float64), config.model.class_m)
+    model = replace(config.model, classes=len(classes.keys))
+    driven = np.stack([views.poses[views.frames == f][0] for f in np.unique(views.frames)]) \
+        if len(sequence_paths) == 1 else views.poses
+    normalisation = PoseNormalisation.of(driven)
+    labels, offsets = _labels(views, classes, model)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    net = SceneCoordinateNet(model).to(config.device)
+    optimiser = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    steps_per_epoch = len(views.images) // config.batch_size
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step / (config.epochs * steps_per_epoch), 1.0))))
+    history, best, epoch = [], None, 0
+    if (out / STATE).is_file():
+        state = torch.load(out / STATE, weights_only=False)
+        if state["config"] != _record(config) or state["classes"] != asdict(classes):
+            raise AprError(f"{out}: holds a run with other training options or another map; pass another --out "
+                           f"or remove {out / STATE} to start again")
+        net.load_state_dict(state["net"])
+        optimiser.load_state_dict(state["optimiser"])
+        schedule.load_state_dict(state["schedule"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        history, best, epoch = state["history"], state["best"], state["epoch"]
+    regressor = SceneCoordinateRegressor(net, classes, normalisation)
+    started = time.perf_counter() - sum(row["seconds"] for row in history)
+    weights = torch.as_tensor(labels >= 0, dtype=torch.float32) + 1e-6  # a scan without cells draws any
+    while epoch < config.epochs and not (config.max_minutes and time.perf_counter() - started
+                                         > 60 * config.max_minutes):
+        net.train()
+        epoch_started, losses, order = time.perf_counter(), [], rng.permutation(len(views.images))
+        for step in range(steps_per_epoch):
+            chosen = order[step * config.batch_size:(step + 1) * config.batch_size]
+            cells = torch.multinomial(weights[chosen], config.cells_per_scan, replacement=True,
+                                      generator=torch.Generator().manual_seed(int(rng.integers(2**31))))
+            rows = torch.arange(len(chosen))[:, None]
+            target = torch.as_tensor(labels[chosen])[rows, cells]
+            image = torch.as_tensor(views.images[chosen].astype(np.float32), device=config.device)
+            place = None if views.places is None else torch.as_tensor(views.places[chosen], device=config.device)
+            logits, predicted = net(image, place, cells.to(config.device))
+            target, valid = target.to(config.device), (target >= 0).to(config.device)
+            loss = F.cross_entropy(logits.transpose(1, 2), target, ignore_index=-1)
+            if valid.any():
+                wanted = torch.as_tensor(offsets[chosen], device=config.device)[rows, cells]
+                loss = loss + config.offset_weight * (predicted - wanted).abs().sum(dim=-1)[valid].mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            losses.append(loss.item())
+            if progress is not None:
+                progress("train", epoch * steps_per_epoch + step + 1, config.epochs * steps_per_epoch,
+                         {"epoch": epoch + 1, "loss": float(np.mean(losses)),
+                          **(history[-1].get("validation", {}) if history else {})})
+        epoch += 1
+        row = {"epoch": epoch, "loss": float(np.mean(losses)), "learning_rate": schedule.get_last_lr()[0]}
+        if checked is not None:
+            position, rotation = pose_errors(_solve(regressor, checked).poses, checked.poses)
+            row["validation"] = error_summary(position, np.degrees(rotation))
+        row["seconds"] = time.perf_counter() - epoch_started
+        history.append(row)
+        score = score_errors(row["validation"]) if checked is not None else -epoch
+        if best is None or score < best["score"]:
+            best = {"epoch": epoch, "score": score}
+            write_atomic(out / WEIGHTS, save_tensors({k: v.detach().cpu().contiguous()
+                                                      for k, v in net.state_dict().items()}))
+        state = io.BytesIO()
+        torch.save({"net": net.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
+                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": history,
+                    "best": best, "epoch": epoch, "config": _record(config), "classes": asdict(classes)}, state)
+        write_atomic(out / STATE, state.getvalue())
+        if checked is not None:
+            plot_validation(history, out / PLOT, "scene-coordinate pose: validation errors per epoch")
+    net.load_state_dict(load_tensors((out / WEIGHTS).read_bytes()))
+    fitted_on = None
+    if checked is not None:
+        prediction = _solve(regressor, checked)
+        position, rotation = pose_errors(prediction.poses, checked.poses)
+        right = (position <= 2.0) & (np.degrees(rotation) <= 5.0)
+        regressor.confidence = fit_inlier_confidence(prediction.inliers, prediction.cells, right)
+        fitted_on = {"frames": len(right), "within": int(right.sum())}
+    regressor.info = {"sequences": [str(p) for p in sequence_paths], "validation": None if validation is None
+                      else str(validation), "views": len(views.images), "classes": len(classes.keys),
+                      "epochs": epoch, "best_epoch": best["epoch"], "steps_per_epoch": steps_per_epoch,
+                      "seconds": sum(row["seconds"] for row in history), "confidence_fitted_on": fitted_on,
+                      "options": _record(config), "best_validation": history[best["epoch"] - 1].get("validation"),
+                      "history": history}
+    regressor.net.eval()
+    save_meta(regressor, out)
+    return regressor
+
+
+def save_meta(regressor: SceneCoordinateRegressor, out: Path) -> None:
+    meta = {"format": FORMAT, "method": regressor.method, "config": regressor.config.as_dict(),
+            "classes": asdict(regressor.classes), "normalisation": asdict(regressor.normalisation),
+            "confidence": asdict(regressor.confidence), "place_encoder_hash": regressor.place_hash,
+            "training": regressor.info}
+    write_atomic(out / META, json.dumps(meta, indent=2).encode())
+
+
+def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegressor:
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / META).read_text())
+        if meta.get("format") != FORMAT:
+            raise AprError(f"{folder}: scene-coordinate checkpoint format {meta.get('format')!r}; expected "
+                           f"{FORMAT!r} (retrain it with `lidarplace train-pose --method scene-coordinates`)")
+        net = SceneCoordinateNet(ScrConfig.from_dict(meta["config"]))
+        net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
+        cells = meta["classes"]
+        classes = WorldCells(tuple(cells["origin"]), cells["size"], cells["columns"], tuple(cells["keys"]))
+        normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
+        confidence = InlierConfidence(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
+                                      meta["confidence"]["orientation_deg"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
+        raise AprError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
+    regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence)
+    if regressor.place_hash != meta.get("place_encoder_hash"):
+        raise AprError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} encoder "
+                       "(its weights changed since); retrain it with `lidarplace train-pose`")
+    return regressor
