@@ -57,7 +57,8 @@ class ScrConfig:
     classes: int = 0  # set from the map at training
     min_points: int = 2  # a cell with fewer points gives no correspondence
     inlier_m: float = 1.5
-    hypotheses: int = 256
+    hypotheses: int = 512
+    candidates: int = 3  # world points per cell offered to RANSAC: the likeliest classes'
 
     def __post_init__(self):
         get_sensor(self.sensor)
@@ -196,31 +197,48 @@ def offset_targets(world: np.ndarray, labels: np.ndarray, classes: WorldCells) -
     return np.concatenate([(world[..., :2] - centres) / classes.size, world[..., 2:] / OFFSET_HEIGHT_M], axis=-1)
 
 
-def world_points(logits: torch.Tensor, offsets: torch.Tensor, classes: WorldCells) -> np.ndarray:
-    """(K, 3) world coordinates from one scan's class logits (K, classes) and offsets (K, 3)."""
-    label = logits.argmax(dim=1).cpu().numpy()
+def world_candidates(logits: torch.Tensor, offsets: torch.Tensor, classes: WorldCells, candidates: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The `candidates` likeliest world points of each of one scan's K cells, from its class logits (K, classes)
+    and offsets (K, 3): (K * candidates, 3) points, their cells (K * candidates,) and class probabilities."""
+    probability, label = torch.softmax(logits, dim=1).topk(min(candidates, logits.shape[1]), dim=1)
     offset = offsets.cpu().numpy().astype(np.float64)
-    return np.column_stack([classes.centres[label] + offset[:, :2] * classes.size, offset[:, 2] * OFFSET_HEIGHT_M])
+    cells = np.repeat(np.arange(len(offset)), label.shape[1])
+    centres = classes.centres[label.cpu().numpy().ravel()]
+    world = np.column_stack([centres + offset[cells, :2] * classes.size, offset[cells, 2] * OFFSET_HEIGHT_M])
+    return world, cells, probability.cpu().numpy().ravel().astype(np.float64)
 
 
-def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: np.random.Generator
-               ) -> tuple[np.ndarray, int]:
+SCORED = 1024  # correspondences, drawn like the hypotheses' pairs, that score each hypothesis
+
+
+def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: np.random.Generator,
+               weights: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """world_T_sensor from (N, 3) sensor-frame points and their predicted world points: the (x, y, yaw) of two
-    correspondences, drawn `hypotheses` times, scores the correspondences within `inlier_m` in the plane; the
-    best hypothesis's inliers are fitted rigidly in 3-D, twice. Returns the pose and its inlier count."""
+    correspondences, drawn `hypotheses` times (in proportion to `weights`, where given), is scored by how many of
+    `SCORED` correspondences it brings within `inlier_m` in the plane; all correspondences within `inlier_m` of
+    the best one are fitted rigidly in 3-D, twice. Returns the pose and its inlier count."""
     count = len(source)
     if count < 3:
         return np.eye(4), 0
-    pairs = rng.integers(0, count, size=(config.hypotheses, 2))
+    chance = None if weights is None else weights / weights.sum()
+    pairs = rng.choice(count, size=(config.hypotheses, 2), p=chance)
     a, b = source[pairs[:, 0], :2], source[pairs[:, 1], :2]
     world_a, world_b = target[pairs[:, 0], :2], target[pairs[:, 1], :2]
     yaw = (np.arctan2(*(world_b - world_a).T[::-1]) - np.arctan2(*(b - a).T[::-1]))
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    rotations = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], axis=1)
-    translations = world_a - np.einsum("hij,hj->hi", rotations, a)
-    moved = np.einsum("hij,nj->hni", rotations, source[:, :2]) + translations[:, None]
-    inliers = np.linalg.norm(moved - target[None, :, :2], axis=2) < config.inlier_m
-    chosen = inliers[inliers.sum(axis=1).argmax()]
+    cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    shift = world_a - np.column_stack([cos[:, 0] * a[:, 0] - sin[:, 0] * a[:, 1],
+                                       sin[:, 0] * a[:, 0] + cos[:, 0] * a[:, 1]])
+
+    def squared_misses(hypotheses, points):
+        """(H, P) squared planar distances between the moved sensor-frame points and their world points."""
+        x, y = source[None, points, 0], source[None, points, 1]
+        return ((cos[hypotheses] * x - sin[hypotheses] * y + shift[hypotheses, :1] - target[None, points, 0]) ** 2
+                + (sin[hypotheses] * x + cos[hypotheses] * y + shift[hypotheses, 1:] - target[None, points, 1]) ** 2)
+
+    scored = rng.choice(count, size=min(count, SCORED), replace=False, p=chance)
+    best = (squared_misses(slice(None), scored) < config.inlier_m ** 2).sum(axis=1).argmax()
+    chosen = squared_misses([best], slice(None))[0] < config.inlier_m ** 2
     if chosen.sum() < 3:
         return np.eye(4), int(chosen.sum())
     pose = rigid_fit(source[chosen], target[chosen])
@@ -300,8 +318,9 @@ class SceneCoordinateRegressor:
                 place = None if places is None else torch.as_tensor(places[index:index + 1], device=device)
                 logits, offsets = self.net(torch.as_tensor(images[index:index + 1], device=device), place,
                                            torch.as_tensor(cells, device=device)[None])
-                world = world_points(logits[0], offsets[0], self.classes)
-                pose, count = solve_pose(centroids[index][cells], world, self.config, rng)
+                world, cell, probability = world_candidates(logits[0], offsets[0], self.classes,
+                                                            self.config.candidates)
+                pose, count = solve_pose(centroids[index][cells][cell], world, self.config, rng, probability)
                 poses.append(pose)
                 inliers.append(count)
                 used.append(len(cells))

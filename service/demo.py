@@ -1,7 +1,7 @@
 """The embedded demo: on a data directory that never held a database, a `demo` database from a small
-simulated urban session, so that a first query works, with a verified pose (the place scans are kept) and an
-APR pose (the bundled pose model `models/weights/apr-demo`, trained on this very session with the command in
-docs/pose.md, since training it at first start would take minutes).
+simulated urban session, so that a first query works, with a verified pose (the place scans are kept) and a
+map-free pose (the bundled scene-coordinate model `models/weights/pose-demo`, trained on this very session with
+the command in docs/pose.md, since training it at first start would take minutes).
 Session 00 is stored; session 01 drives through the same streets and its scans make good queries
 (DATA/sequences/demo/01/velodyne/*.bin)."""
 
@@ -19,7 +19,7 @@ from lidarplace.training.pose_models import attach_to_database
 
 DEMO = "demo"
 WORLD, SEED, SESSIONS, FRAMES, SENSOR = "urban", 7, 2, 10, "hdl64"
-POSE_MODEL = BUNDLED / "apr-demo"
+POSE_MODEL = BUNDLED / "pose-demo"
 
 log = logging.getLogger("lidarplace.service")
 

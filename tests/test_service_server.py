@@ -46,8 +46,8 @@ def test_documented_examples_query_the_demo(tmp_path):
             verified = np.asarray(result["pose_estimates"]["verified"]["pose"])
             assert np.linalg.norm(verified[:3, 3] - truth[:, 3]) < 0.5
             apr = result["pose_estimates"]["apr"]  # the bundled demo pose model
-            assert apr["method"] == "absolute pose regression, calibrated"
-            assert np.linalg.norm(np.asarray(apr["pose"])[:3, 3] - truth[:, 3]) < 3.0
+            assert apr["method"] == "scene-coordinates, calibrated"
+            assert np.linalg.norm(np.asarray(apr["pose"])[:3, 3] - truth[:, 3]) < 1.0
 
         for python in documented("python"):
             printed = subprocess.run([sys.executable, "-c", python.replace("http://127.0.0.1:8000", server.url)],
