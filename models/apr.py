@@ -475,25 +475,23 @@ def head_spreads(head_poses: dict[str, np.ndarray]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ConfidenceModel:
-    """The probability that the APR pose is within `position_m` and `orientation_deg` of the truth, from how far
-    its three heads disagree: a logistic model of log(1 + spread) in metres and degrees, fitted on a validation
-    session (`lidarplace.training.apr.fit_confidence`). Without coefficients it is not calibrated and
-    gives exp(-d / 1 m), d the position spread."""
+    """The probability that a map-free pose is within `position_m` and `orientation_deg` of the truth: a logistic
+    model of log(1 + features), fitted on a validation session (`lidarplace.training.pose_state`). The APR's
+    features are how far its three heads disagree (metres, degrees), the scene-coordinate model's its RANSAC
+    inliers and outliers. Without coefficients it is not calibrated, and each model says what it gives then."""
 
-    coefficients: tuple = ()  # (bias, position weight, orientation weight)
+    coefficients: tuple = ()  # (bias, one weight per feature)
     position_m: float = 2.0
     orientation_deg: float = 5.0
 
     @property
     def calibrated(self) -> bool:
-        return len(self.coefficients) == 3
+        return len(self.coefficients) > 1
 
-    def __call__(self, spreads: np.ndarray) -> np.ndarray:
-        spreads = np.asarray(spreads, np.float64).reshape(-1, 2)
-        if not self.calibrated:
-            return np.exp(-spreads[:, 0] / 1.0)
+    def __call__(self, features: np.ndarray) -> np.ndarray:
         bias, weights = self.coefficients[0], np.asarray(self.coefficients[1:])
-        return 1.0 / (1.0 + np.exp(-(bias + np.log1p(spreads) @ weights)))
+        features = np.asarray(features, np.float64).reshape(-1, len(weights))
+        return 1.0 / (1.0 + np.exp(-(bias + np.log1p(features) @ weights)))
 
 
 def network_poses(net: AprNet, normalisation: PoseNormalisation, points: np.ndarray, images: np.ndarray,
@@ -559,7 +557,8 @@ class PoseRegressor:
                 raise AprError(f"the scan does not look like one of the pose model's sensor ({config.sensor}): "
                                f"{problem}; expected a scan from the sensor the model was trained on")
         poses = self._cropped_head_poses(cropped, places)
-        return poses[answer_head(config)], self.confidence(head_spreads(poses))
+        spreads = head_spreads(poses)  # uncalibrated: exp(-position spread / 1 m)
+        return poses[answer_head(config)], self.confidence(spreads) if self.calibrated else np.exp(-spreads[:, 0])
 
     def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """(world_T_query, confidence); `place` is the scan's place descriptor (`place_hash`'s encoder) if known."""

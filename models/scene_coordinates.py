@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lidarplace.models.apr import PoseNormalisation, place_descriptors, place_encoder, rigid_fit
+from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder, rigid_fit
 from lidarplace.models.apr_config import AprError
 from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
@@ -250,28 +250,6 @@ def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: n
     return pose, int(chosen.sum())
 
 
-@dataclass(frozen=True)
-class InlierConfidence:
-    """The probability that the pose is within `position_m` and `orientation_deg` of the truth, from the RANSAC
-    fit: a logistic model of log(1 + inliers) and log(1 + outliers), fitted on a validation session
-    (`lidarplace.training.scene_coordinates`). Uncalibrated, it is the share of inliers."""
-
-    coefficients: tuple = ()  # (bias, inlier weight, outlier weight)
-    position_m: float = 2.0
-    orientation_deg: float = 5.0
-
-    @property
-    def calibrated(self) -> bool:
-        return len(self.coefficients) == 3
-
-    def __call__(self, inliers: np.ndarray, cells: np.ndarray) -> np.ndarray:
-        inliers, cells = np.asarray(inliers, np.float64), np.asarray(cells, np.float64)
-        if not self.calibrated:
-            return inliers / np.maximum(cells, 1.0)
-        features = np.log1p(np.column_stack([inliers, cells - inliers]))
-        return 1.0 / (1.0 + np.exp(-(self.coefficients[0] + features @ np.asarray(self.coefficients[1:]))))
-
-
 @dataclass
 class SceneCoordinatePrediction:
     poses: np.ndarray  # (B, 4, 4) world_T_sensor
@@ -288,7 +266,8 @@ class SceneCoordinateRegressor:
     classes: WorldCells
     normalisation: PoseNormalisation  # the map box the training poses span (for refusing another map)
     info: dict = field(default_factory=dict)
-    confidence: InlierConfidence = InlierConfidence()
+    confidence: ConfidenceModel = ConfidenceModel()  # of log(1 + inliers), log(1 + outliers); uncalibrated: the
+    # inlier share
     method = "scene-coordinates"
 
     @property
@@ -344,11 +323,21 @@ class SceneCoordinateRegressor:
             places = place_descriptors([np.asarray(c) for c in clouds], self.config)
         prediction = self.correspondences(np.stack([i[0] for i in inputs]), places,
                                           np.stack([i[1] for i in inputs]), np.stack([i[2] for i in inputs]))
-        return prediction.poses, self.confidence(prediction.inliers, prediction.cells)
+        return prediction.poses, self.pose_confidence(prediction)
+
+    def pose_confidence(self, prediction: SceneCoordinatePrediction) -> np.ndarray:
+        if not self.calibrated:
+            return prediction.inliers / np.maximum(prediction.cells, 1)
+        return self.confidence(inlier_features(prediction))
 
     def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         poses, confidence = self.predict_batch([points], None if place is None else np.asarray(place)[None])
         return poses[0], float(confidence[0])
+
+
+def inlier_features(prediction: SceneCoordinatePrediction) -> np.ndarray:
+    """(B, 2): the inliers and outliers of each pose's RANSAC fit, what its confidence is a model of."""
+    return np.column_stack([prediction.inliers, prediction.cells - prediction.inliers])
 
 
 def prepare_scan(points: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

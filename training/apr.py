@@ -73,6 +73,7 @@ from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import crop_range, transform_points
 from lidarplace.scans.projections import range_image_pixels, range_image_size
 from lidarplace.scans.sequence import open_sequence
+from lidarplace.training.pose_state import cosine_schedule, logistic_confidence, resume, save_state
 
 WEIGHTS, META, STATE, PLOT = "model.safetensors", "apr.json", "train_state.pt", "validation.png"
 CACHE_VERSION = 1
@@ -356,18 +357,9 @@ def fit_confidence(head_poses: dict[str, np.ndarray], truth: np.ndarray, head: s
                    position_m: float = 2.0, orientation_deg: float = 5.0) -> tuple[ConfidenceModel, dict]:
     """A logistic model of whether the answer's pose (`head`) is within the tolerances, from the heads'
     spreads."""
-    from sklearn.linear_model import LogisticRegression
-
     position, rotation = pose_errors(head_poses[head], truth)
     right = (position <= position_m) & (np.degrees(rotation) <= orientation_deg)
-    features = np.log1p(head_spreads(head_poses))
-    if right.all() or not right.any():  # one class: the share, shrunk towards 1/2, whatever the spread
-        share = (right.sum() + 1.0) / (len(right) + 2.0)
-        coefficients = (float(np.log(share / (1.0 - share))), 0.0, 0.0)
-    else:
-        model = LogisticRegression(C=10.0).fit(features, right)
-        coefficients = (float(model.intercept_[0]), *(float(w) for w in model.coef_[0]))
-    confidence = ConfidenceModel(coefficients, position_m, orientation_deg)
+    confidence = logistic_confidence(head_spreads(head_poses), right, position_m, orientation_deg)
     return confidence, {"frames": len(right), "within": int(right.sum())}
 
 
@@ -456,20 +448,9 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
     net = net.to(config.device)
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps_per_epoch = math.ceil(len(views.driven) / config.batch_size)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimiser, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step / (config.epochs * steps_per_epoch), 1.0))))
-    history, best, epoch = [], None, 0
-    if (out / STATE).is_file():
-        state = torch.load(out / STATE, weights_only=False)
-        if state["config"] != _record(config) or state["normalisation"] != asdict(normalisation):
-            raise AprError(f"{out}: holds a run with other training options or another map; pass another --out "
-                           f"or remove {out / STATE} to start again")
-        net.load_state_dict(state["net"])
-        optimiser.load_state_dict(state["optimiser"])
-        schedule.load_state_dict(state["schedule"])
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
-        history, best, epoch = state["history"], state["best"], state["epoch"]
+    schedule = cosine_schedule(optimiser, config.epochs * steps_per_epoch)
+    identity = {"config": _record(config), "normalisation": asdict(normalisation)}
+    history, best, epoch = resume(out / STATE, net, optimiser, schedule, rng, identity)
     started = time.perf_counter() - sum(row["seconds"] for row in history)
     if epoch == 0 and model.place_encoder and config.place_warmup_steps:
         _warm_up_place(net, views, normalisation, config, rng)
@@ -521,12 +502,7 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
         if best is None or score < best["score"]:
             best = {"epoch": epoch, "score": score}
             _save_weights(net, out)
-        state = io.BytesIO()
-        torch.save({"net": net.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
-                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": history,
-                    "best": best, "epoch": epoch, "config": _record(config),
-                    "normalisation": asdict(normalisation)}, state)
-        write_atomic(out / STATE, state.getvalue())
+        save_state(out / STATE, net, optimiser, schedule, rng, history, best, epoch, identity)
         if checked is not None:
             plot_validation(history, out / PLOT)
     net.load_state_dict(load_tensors((out / WEIGHTS).read_bytes()))

@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import os
 import time
 from collections.abc import Callable
@@ -37,15 +36,15 @@ import torch.nn.functional as F
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
-from lidarplace.models.apr import PoseNormalisation, place_descriptors, place_encoder
+from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.scene_coordinates import (
-    InlierConfidence,
     SceneCoordinateNet,
     SceneCoordinateRegressor,
     ScrConfig,
     WorldCells,
     cell_centroids,
+    inlier_features,
     offset_targets,
     polar_cells,
     polar_input,
@@ -54,6 +53,7 @@ from lidarplace.scans.io import write_atomic
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.apr import error_summary, plot_validation, score_errors
+from lidarplace.training.pose_state import cosine_schedule, logistic_confidence, resume, save_state
 
 WEIGHTS, META, STATE, PLOT = "model.safetensors", "scr.json", "train_state.pt", "validation.png"
 FORMAT = "lidarplace-scr/1"
@@ -199,20 +199,6 @@ def _solve(regressor: SceneCoordinateRegressor, prepared: PreparedScans):
                                      prepared.counts)
 
 
-def fit_inlier_confidence(inliers: np.ndarray, cells: np.ndarray, right: np.ndarray, position_m: float = 2.0,
-                          orientation_deg: float = 5.0) -> InlierConfidence:
-    """A logistic model of whether a pose is within the tolerances (`right`), from its RANSAC inliers."""
-    from sklearn.linear_model import LogisticRegression
-
-    if right.all() or not right.any():  # one class: the share, shrunk towards 1/2, whatever the inliers
-        share = (right.sum() + 1.0) / (len(right) + 2.0)
-        return InlierConfidence((float(np.log(share / (1.0 - share))), 0.0, 0.0), position_m, orientation_deg)
-    features = np.log1p(np.column_stack([inliers, cells - inliers]).astype(np.float64))
-    model = LogisticRegression(C=10.0).fit(features, right)
-    return InlierConfidence((float(model.intercept_[0]), *(float(w) for w in model.coef_[0])), position_m,
-                            orientation_deg)
-
-
 def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | os.PathLike,
                             config: ScrTrainingConfig = ScrTrainingConfig(),
                             validation: str | os.PathLike | None = None,
@@ -248,20 +234,9 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
     net = SceneCoordinateNet(model).to(config.device)
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps_per_epoch = len(views.images) // config.batch_size
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimiser, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step / (config.epochs * steps_per_epoch), 1.0))))
-    history, best, epoch = [], None, 0
-    if (out / STATE).is_file():
-        state = torch.load(out / STATE, weights_only=False)
-        if state["config"] != _record(config) or state["classes"] != asdict(classes):
-            raise AprError(f"{out}: holds a run with other training options or another map; pass another --out "
-                           f"or remove {out / STATE} to start again")
-        net.load_state_dict(state["net"])
-        optimiser.load_state_dict(state["optimiser"])
-        schedule.load_state_dict(state["schedule"])
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
-        history, best, epoch = state["history"], state["best"], state["epoch"]
+    schedule = cosine_schedule(optimiser, config.epochs * steps_per_epoch)
+    identity = {"config": _record(config), "classes": asdict(classes)}
+    history, best, epoch = resume(out / STATE, net, optimiser, schedule, rng, identity)
     regressor = SceneCoordinateRegressor(net, classes, normalisation)
     started = time.perf_counter() - sum(row["seconds"] for row in history)
     weights = torch.as_tensor(labels >= 0, dtype=torch.float32) + 1e-6  # a scan without cells draws any
@@ -304,11 +279,7 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
             best = {"epoch": epoch, "score": score}
             write_atomic(out / WEIGHTS, save_tensors({k: v.detach().cpu().contiguous()
                                                       for k, v in net.state_dict().items()}))
-        state = io.BytesIO()
-        torch.save({"net": net.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
-                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": history,
-                    "best": best, "epoch": epoch, "config": _record(config), "classes": asdict(classes)}, state)
-        write_atomic(out / STATE, state.getvalue())
+        save_state(out / STATE, net, optimiser, schedule, rng, history, best, epoch, identity)
         if checked is not None:
             plot_validation(history, out / PLOT, "scene-coordinate pose: validation errors per epoch")
     net.load_state_dict(load_tensors((out / WEIGHTS).read_bytes()))
@@ -317,7 +288,7 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
         prediction = _solve(regressor, checked)
         position, rotation = pose_errors(prediction.poses, checked.poses)
         right = (position <= 2.0) & (np.degrees(rotation) <= 5.0)
-        regressor.confidence = fit_inlier_confidence(prediction.inliers, prediction.cells, right)
+        regressor.confidence = logistic_confidence(inlier_features(prediction), right)
         fitted_on = {"frames": len(right), "within": int(right.sum())}
     regressor.info = {"sequences": [str(p) for p in sequence_paths], "validation": None if validation is None
                       else str(validation), "views": len(views.images), "classes": len(classes.keys),
@@ -350,8 +321,8 @@ def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegresso
         cells = meta["classes"]
         classes = WorldCells(tuple(cells["origin"]), cells["size"], cells["columns"], tuple(cells["keys"]))
         normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
-        confidence = InlierConfidence(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
-                                      meta["confidence"]["orientation_deg"])
+        confidence = ConfidenceModel(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
+                                     meta["confidence"]["orientation_deg"])
     except (OSError, json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
         raise AprError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
     regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence)
