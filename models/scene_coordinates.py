@@ -221,7 +221,8 @@ def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: n
     count = len(source)
     if count < 3:
         return np.eye(4), 0
-    chance = None if weights is None else weights / weights.sum()
+    # a probability that underflowed to 0 would leave too few correspondences to draw the referees from
+    chance = None if weights is None else (weights + 1e-9) / (weights + 1e-9).sum()
     pairs = rng.choice(count, size=(config.hypotheses, 2), p=chance)
     a, b = source[pairs[:, 0], :2], source[pairs[:, 1], :2]
     world_a, world_b = target[pairs[:, 0], :2], target[pairs[:, 1], :2]

@@ -76,6 +76,9 @@ def test_pose_is_solved_from_correspondences_with_outliers():
     assert np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1))) < 0.5
     assert abs(inliers - (~wrong).sum()) < 20
     assert solve_pose(source[:2], target[:2], TINY, rng)[1] == 0
+    weights = np.where(wrong, 0.0, 1.0)  # probabilities that underflowed: fewer non-zero than referees drawn
+    pose, _ = solve_pose(source[:300], target[:300], TINY, rng, weights[:300])
+    assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.3
 
 
 def test_moved_views_keep_their_points_where_they_are_in_the_world(tmp_path):
