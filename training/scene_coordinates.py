@@ -194,8 +194,7 @@ def _labels(prepared: PreparedScans, classes: WorldCells, config: ScrConfig) -> 
 
 
 def _solve(regressor: SceneCoordinateRegressor, prepared: PreparedScans):
-    places = None if prepared.places is None else prepared.places
-    return regressor.correspondences(prepared.images.astype(np.float32), places, prepared.centroids,
+    return regressor.correspondences(prepared.images.astype(np.float32), prepared.places, prepared.centroids,
                                      prepared.counts)
 
 
@@ -225,15 +224,13 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
     occupied = views.counts >= config.model.min_points
     classes = WorldCells.of(views.world[occupied][:, :2].astype(np.float64), config.model.class_m)
     model = replace(config.model, classes=len(classes.keys))
-    driven = np.stack([views.poses[views.frames == f][0] for f in np.unique(views.frames)]) \
-        if len(sequence_paths) == 1 else views.poses
-    normalisation = PoseNormalisation.of(driven)
+    normalisation = PoseNormalisation.of(views.poses)  # the box of the views' poses: for refusing another map
     labels, offsets = _labels(views, classes, model)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     net = SceneCoordinateNet(model).to(config.device)
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    steps_per_epoch = len(views.images) // config.batch_size
+    steps_per_epoch = max(1, len(views.images) // config.batch_size)
     schedule = cosine_schedule(optimiser, config.epochs * steps_per_epoch)
     identity = {"config": _record(config), "classes": asdict(classes)}
     history, best, epoch = resume(out / STATE, net, optimiser, schedule, rng, identity)
