@@ -36,6 +36,7 @@ from torch import nn
 
 from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder, rigid_fit
 from lidarplace.models.apr_config import AprError
+from lidarplace.scans.projections import polar_cells
 from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
 
@@ -75,13 +76,10 @@ class ScrConfig:
         return cls(**{key: tuple(value) if isinstance(value, list) else value for key, value in values.items()})
 
 
-def polar_cells(points: np.ndarray, config: ScrConfig) -> np.ndarray:
+def grid_cells(points: np.ndarray, config: ScrConfig) -> np.ndarray:
     """The polar cell (ring * sectors + sector) of every point, -1 outside the grid or the height range."""
-    ring = np.floor(np.hypot(points[:, 0], points[:, 1]) / config.ring_m).astype(np.int64)
-    sector = np.floor((np.arctan2(points[:, 1], points[:, 0]) + np.pi) / (2 * np.pi) * config.sectors)
-    sector = sector.astype(np.int64) % config.sectors
-    inside = (ring < config.rings) & (points[:, 2] > config.z_range[0]) & (points[:, 2] < config.z_range[1])
-    return np.where(inside, ring * config.sectors + sector, -1)
+    cells = polar_cells(points, config.rings, config.sectors, config.rings * config.ring_m)
+    return np.where((points[:, 2] > config.z_range[0]) & (points[:, 2] < config.z_range[1]), cells, -1)
 
 
 def polar_input(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> np.ndarray:
@@ -344,6 +342,6 @@ def inlier_features(prediction: SceneCoordinatePrediction) -> np.ndarray:
 def prepare_scan(points: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A sensor-frame scan's polar image, cell centroids and cell counts."""
     points = np.asarray(points, np.float32)[:, :3]
-    cells = polar_cells(points, config)
+    cells = grid_cells(points, config)
     centroids, counts = cell_centroids(points, cells, config)
     return polar_input(points, cells, config), centroids.astype(np.float32), counts

@@ -75,6 +75,16 @@ def bev_max_height(
     return _max_per_cell(cells, heights, size * size, empty).reshape(size, size)
 
 
+def polar_cells(points: np.ndarray, rings: int, sectors: int, max_range: float) -> np.ndarray:
+    """The polar cell (ring * sectors + sector) of each point, equal rings out to `max_range`, sectors from -pi;
+    -1 at or beyond `max_range`."""
+    xy = np.asarray(points)[:, :2].astype(np.float64)
+    radius = np.hypot(xy[:, 0], xy[:, 1])
+    ring = np.floor(radius / max_range * rings).astype(np.int64)
+    sector = np.floor((np.arctan2(xy[:, 1], xy[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
+    return np.where(radius < max_range, ring * sectors + sector, -1)
+
+
 def polar_image(
     points: np.ndarray,
     rings: int = 20,
@@ -93,13 +103,9 @@ def polar_image(
         raise ValueError(f"rings, sectors and max_range must be positive; got {rings}, {sectors}, {max_range}")
     if reduction not in ("max-height", "density"):
         raise ValueError(f"unknown reduction {reduction!r}; expected 'max-height' or 'density'")
-    xy = points[:, :2].astype(np.float64)
-    radius = np.hypot(xy[:, 0], xy[:, 1])
-    inside = radius < max_range
-    ring = np.floor(radius[inside] / max_range * rings).astype(np.int64)
-    azimuth = np.arctan2(xy[inside, 1], xy[inside, 0])
-    sector = np.floor((azimuth + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
-    cells = ring * sectors + sector
+    cells = polar_cells(points, rings, sectors, max_range)
+    inside = cells >= 0
+    cells = cells[inside]
     if reduction == "density":
         image = np.bincount(cells, minlength=rings * sectors).astype(np.float32)
     else:

@@ -11,7 +11,7 @@ from lidarplace.models.scene_coordinates import (
     SceneCoordinateNet,
     ScrConfig,
     WorldCells,
-    polar_cells,
+    grid_cells,
     polar_input,
     solve_pose,
 )
@@ -43,8 +43,8 @@ def test_a_yaw_of_whole_sectors_rolls_the_polar_image_and_the_networks_cells_wit
     config = ScrConfig(**{**TINY.as_dict(), "classes": 5})
     points = _cloud(0, 4000)[:, :3]
     turned = _yaw(points, 3 * 2 * np.pi / config.sectors)
-    image = polar_input(points, polar_cells(points, config), config)
-    rolled = polar_input(turned, polar_cells(turned, config), config)
+    image = polar_input(points, grid_cells(points, config), config)
+    rolled = polar_input(turned, grid_cells(turned, config), config)
     changed = np.abs(np.roll(image, 3, axis=2) - rolled).max(axis=0) > 1e-4
     assert changed.mean() < 0.02  # a few points at sector edges move to the next sector
     net = SceneCoordinateNet(config).eval()

@@ -44,9 +44,9 @@ from lidarplace.models.scene_coordinates import (
     ScrConfig,
     WorldCells,
     cell_centroids,
+    grid_cells,
     inlier_features,
     offset_targets,
-    polar_cells,
     polar_input,
 )
 from lidarplace.scans.io import write_atomic
@@ -161,7 +161,7 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
             kept = rng.random(len(cloud)) >= rng.uniform(0.0, config.dropout) if augmented else slice(None)
             inverse = np.linalg.inv(transform).astype(np.float32)
             moved = cloud[kept] @ inverse[:3, :3].T + inverse[:3, 3]
-            cells = polar_cells(moved, model)
+            cells = grid_cells(moved, model)
             centroids, counts = cell_centroids(moved, cells, model)
             moved_clouds.append(moved)
             parts["images"].append(polar_input(moved, cells, model).astype(np.float16))
