@@ -17,6 +17,7 @@ index brought to exactly that transaction's generation, so it never sees part of
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sqlite3
 import tempfile
@@ -92,6 +93,7 @@ class PlaceDatabase:
         self._generation = 0
         self._snapshot_generation = -1
         self._closed = False
+        self._inode = _inode(path)
         if self._lock is not None:
             self._lock.acquire()
         try:
@@ -177,6 +179,8 @@ class PlaceDatabase:
             raise DatabaseError(f"{self.path}: the database is closed")
         connection = getattr(self._local, "connection", None)
         if connection is None:
+            if _inode(self.path) != self._inode:  # a thread's first read of a database deleted or rebuilt since
+                raise DatabaseError(f"{self.path}: deleted or replaced since it was opened; open it again")
             connection = store.connect(self.path / SQLITE)
             self._local.connection = connection
             with self._connections_mutex:
@@ -462,6 +466,13 @@ def _publish_folder(path: Path, fill: Callable[[Path], None]) -> None:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def _inode(path: Path) -> int | None:
+    try:
+        return os.stat(path / SQLITE).st_ino
+    except FileNotFoundError:
+        return None
 
 
 def read_manifest(path: Path) -> dict[str, Any]:

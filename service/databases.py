@@ -9,10 +9,12 @@ import shutil
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.database import SQLITE, read_manifest
+from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Encoder
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
 from lidarplace.service.errors import Conflict, NotFound
@@ -24,11 +26,33 @@ from lidarplace.service.settings import Settings
 POSE_MODEL_FOLDER = "pose_model"
 
 
+@dataclass
+class _Handle:
+    inode: int  # of the SQLite file it was opened on: a rebuilt database has another
+    database: PlaceDatabase
+    users: int = 0
+    retired: bool = False
+
+
+def _folder_stamp(folder: Path) -> tuple[int, int] | None:
+    try:
+        status = folder.stat()
+    except FileNotFoundError:
+        return None
+    return status.st_ino, status.st_mtime_ns
+
+
+def _load_pose_model(folder: Path):
+    from lidarplace.training.pose_models import load_pose_model  # torch, only where a model is
+
+    return load_pose_model(folder)
+
+
 class Databases:
     def __init__(self, root: Path):
         self.root = root
         self._mutex = threading.Lock()
-        self._readers: dict[str, tuple[int, PlaceDatabase]] = {}
+        self._readers: dict[str, _Handle] = {}
         self._encoders: dict[str, Encoder] = {}
         self._pose_models: dict[str, tuple] = {}  # name -> (folder mtime, the database's APR model or None)
         self._write_locks: dict[str, threading.Lock] = {}
@@ -46,22 +70,61 @@ class Databases:
     def exists(self, name: str) -> bool:
         return (self.path(name) / SQLITE).is_file()
 
-    def reader(self, name: str) -> PlaceDatabase:
-        """The shared read-only handle, reopened when the folder was replaced (deleted and built again)."""
-        path = self.path(name)
+    @contextmanager
+    def reading(self, name: str) -> Iterator[PlaceDatabase]:
+        """The shared read-only handle, held open for the block even if the database is deleted or rebuilt
+        meanwhile (a replaced handle closes when its last reader leaves). Whatever fails in the block because
+        the database went away becomes a 404 (deleted) or a 409 (replaced)."""
+        handle = self._lease(name)
         try:
-            inode = os.stat(path / SQLITE).st_ino
+            yield handle.database
+        except Exception as error:
+            gone = self._gone(name, handle)
+            if gone is None:
+                raise
+            raise gone from error
+        finally:
+            self._release(handle)
+
+    def _inode(self, name: str) -> int | None:
+        try:
+            return os.stat(self.path(name) / SQLITE).st_ino
         except FileNotFoundError:
-            raise NotFound(f"no database {name!r}; create it with POST /v1/databases or a build job") from None
+            return None
+
+    def _lease(self, name: str) -> _Handle:
         with self._mutex:
-            cached = self._readers.get(name)
-            if cached is not None and cached[0] == inode:
-                return cached[1]
-            database = PlaceDatabase.open(path)
-            self._readers[name] = (inode, database)
-        if cached is not None:
-            cached[1].close()
-        return database
+            inode = self._inode(name)
+            if inode is None:
+                raise NotFound(f"no database {name!r}; create it with POST /v1/databases or a build job")
+            handle = self._readers.get(name)
+            if handle is None or handle.inode != inode:
+                if handle is not None:
+                    self._retire(handle)
+                handle = _Handle(inode, PlaceDatabase.open(self.path(name)))
+                self._readers[name] = handle
+            handle.users += 1
+            return handle
+
+    def _release(self, handle: _Handle) -> None:
+        with self._mutex:
+            handle.users -= 1
+            if handle.retired and handle.users == 0:
+                handle.database.close()
+
+    def _retire(self, handle: _Handle) -> None:
+        """Close `handle` now if no reader holds it, else when the last one leaves (called under the mutex)."""
+        handle.retired = True
+        if handle.users == 0:
+            handle.database.close()
+
+    def _gone(self, name: str, handle: _Handle) -> NotFound | Conflict | None:
+        inode = self._inode(name)
+        if inode is None:
+            return NotFound(f"database {name!r} was deleted while the request used it")
+        if inode != handle.inode:
+            return Conflict(f"database {name!r} was replaced while the request used it; send the request again")
+        return None
 
     def encoder(self, database: PlaceDatabase) -> Encoder:
         """The encoder that built `database` (cached by its config hash)."""
@@ -78,19 +141,21 @@ class Databases:
         """The map-free pose model the database carries (`train-pose --db`), or None; loaded again
         when its folder changes."""
         folder = database.path / POSE_MODEL_FOLDER
-        stamp = folder.stat().st_mtime_ns if folder.is_dir() else None
-        with self._mutex:
-            cached = self._pose_models.get(name)
-            if cached is not None and cached[0] == stamp:
-                return cached[1]
-        model = None
-        if stamp is not None:
-            from lidarplace.training.pose_models import load_pose_model  # torch, only where a model is
-
-            model = load_pose_model(folder)
-        with self._mutex:
-            self._pose_models[name] = (stamp, model)
-        return model
+        while True:
+            stamp = _folder_stamp(folder)
+            with self._mutex:
+                cached = self._pose_models.get(name)
+                if cached is not None and cached[0] == stamp:
+                    return cached[1]
+            try:
+                model = None if stamp is None else _load_pose_model(folder)
+            except AprError:
+                if _folder_stamp(folder) != stamp:  # replaced while it was read: read the new one
+                    continue
+                raise
+            with self._mutex:
+                self._pose_models[name] = (stamp, model)
+            return model
 
     def create(self, name: str, encoder_name: str, options: dict, settings: Settings) -> None:
         path = self.path(name)
@@ -119,9 +184,9 @@ class Databases:
         with self.writer(name):
             path.rename(trash)  # gone for every reader at once
         with self._mutex:
-            cached = self._readers.pop(name, None)
-        if cached is not None:
-            cached[1].close()
+            handle = self._readers.pop(name, None)
+            if handle is not None:
+                self._retire(handle)
         shutil.rmtree(trash)
 
     def size_bytes(self, name: str) -> int:
@@ -129,6 +194,6 @@ class Databases:
 
     def close(self) -> None:
         with self._mutex:
-            readers, self._readers = list(self._readers.values()), {}
-        for _, database in readers:
-            database.close()
+            for handle in self._readers.values():
+                self._retire(handle)
+            self._readers = {}

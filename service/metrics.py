@@ -7,6 +7,8 @@ import time
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from prometheus_client.core import GaugeMetricFamily
 
+from lidarplace.service.errors import NotFound
+
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
@@ -23,7 +25,11 @@ class ServiceCollector:
         places = GaugeMetricFamily("lidarplace_database_places", "Places stored per database.", labels=["database"])
         databases = self.app.state.databases
         for name in databases.names():
-            places.add_metric([name], len(databases.reader(name)))
+            try:
+                with databases.reading(name) as database:
+                    places.add_metric([name], len(database))
+            except NotFound:  # deleted since it was listed
+                continue
         yield places
 
 

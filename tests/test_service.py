@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 import time
 
 import numpy as np
@@ -412,3 +413,32 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     assert np.allclose(np.asarray(apr["pose"])[:3, :3] @ np.asarray(apr["pose"])[:3, :3].T, np.eye(3), atol=1e-5)
     assert result["timings_ms"]["apr"] > 0 and result["pose_estimates"]["verified"] is None
     assert POSE_MODEL_FOLDER == DATABASE_FOLDER
+
+    (filled.data / "databases/k/.pose_model.new").mkdir()  # left by an attachment that a crash interrupted
+    replacing = threading.Thread(target=lambda: [attach_to_database(tmp_path / "scr", filled.data / "databases/k")
+                                                 for _ in range(20)])
+    replacing.start()
+    answers = []
+    while replacing.is_alive():  # a model replaced under the queries: the old one, none for an instant, or the new
+        answers.append(filled.post("/v1/databases/k/query", content=body, params={"verify_top": 0}))
+    replacing.join()
+    assert answers and all(answer.status_code == 200 for answer in answers), [a.text for a in answers][:3]
+    assert sorted(p.name for p in (filled.data / "databases/k").iterdir() if "pose_model" in p.name) == ["pose_model"]
+
+
+def test_a_database_deleted_or_replaced_under_a_reader(filled, real_data):
+    from lidarplace.index import DatabaseError
+    from lidarplace.service.errors import Conflict, NotFound
+
+    databases = filled.app.state.databases
+    with pytest.raises(NotFound, match="was deleted while"), databases.reading("k") as database:
+        assert filled.delete("/v1/databases/k").status_code == 204
+        len(database)  # this thread's first read of it: the database is gone
+    with pytest.raises(DatabaseError, match="closed"):  # closed when its last reader left
+        len(database)
+    assert filled.post("/v1/databases", json={"name": "k", "encoder": "scancontext"}).status_code == 201
+    with pytest.raises(Conflict, match="replaced while"), databases.reading("k") as database:
+        assert filled.delete("/v1/databases/k").status_code == 204
+        assert filled.post("/v1/databases", json={"name": "k", "encoder": "scancontext"}).status_code == 201
+        assert len(database) == 0  # a thread that read it before goes on reading the old one
+        database.get(12345)  # and of a replaced one a 409

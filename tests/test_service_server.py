@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from test_service_support import Server, street_scan, write_street
@@ -208,3 +209,93 @@ def test_build_in_flight_queries_go_on_writes_wait_restart_interrupts(tmp_path):
             assert client.get_database("a").places == 203  # continued, nothing stored twice
     finally:
         server.stop()
+
+
+def test_sixty_seconds_of_queries_while_databases_are_built_deleted_and_changed(tmp_path):
+    """16 query clients for 60 s on three databases: one that build jobs write (a new build when one ends),
+    one deleted and created again under the queries, one whose places are added and deleted meanwhile. No
+    answer is a 5xx or a broken connection, and every acknowledged write is still there at the end."""
+    write_street(tmp_path / "var/sequences/long", 400, points=2000)
+    seconds, clients = 60.0, 16
+    with Server(tmp_path / "var", **SERVER_SETTINGS) as server, LidarplaceClient(server.url, api_key=KEY) as admin:
+        for name in ("steady", "doomed"):
+            admin.create_database(name, encoder="scancontext")
+            admin.add_places(name, [street_scan(i) for i in range(6)], [{"session": "s", "frame": i} for i in range(6)])
+        deadline = time.monotonic() + seconds
+        statuses, broken, lock = {}, [], threading.Lock()
+        kept, removed, builds = set(), set(), []
+
+        def count(status):
+            with lock:
+                statuses[status] = statuses.get(status, 0) + 1
+
+        def queries(seed):
+            rng = np.random.default_rng(seed)
+            with LidarplaceClient(server.url, timeout=60) as client:
+                while time.monotonic() < deadline:
+                    try:
+                        name = str(rng.choice(["steady", "doomed", "built-0"]))
+                        client.query(name, street_scan(int(rng.integers(6))))
+                        count(200)
+                    except ApiError as error:
+                        count(error.status)
+                    except httpx.HTTPError as error:
+                        broken.append(repr(error))
+
+        def build_again_and_again():
+            with LidarplaceClient(server.url, api_key=KEY, timeout=60) as client:
+                while time.monotonic() < deadline:
+                    name = f"built-{len(builds)}"
+                    client.create_database(name, encoder="scancontext")
+                    job = client.submit_job("build", sequence="long", database=name, batch_size=1)
+                    while time.monotonic() < deadline and job.state in ("queued", "running"):
+                        time.sleep(0.5)
+                        job = client.get_job(job.id)
+                    builds.append(job.state if job.state != "running" else client.cancel_job(job.id).state)
+
+        def delete_and_create_again():
+            with LidarplaceClient(server.url, api_key=KEY, timeout=60) as client:
+                while time.monotonic() < deadline:
+                    client.delete_database("doomed")
+                    client.create_database("doomed", encoder="scancontext")
+                    client.add_places("doomed", [street_scan(i) for i in range(6)],
+                                      [{"session": "s", "frame": i} for i in range(6)])
+
+        def add_and_delete_places():
+            with LidarplaceClient(server.url, api_key=KEY, timeout=60) as client:
+                frame = 100
+                while time.monotonic() < deadline:
+                    added = client.add_place("steady", street_scan(frame), "w", frame).ids[0]
+                    kept.add(added)
+                    if frame % 2:
+                        client.delete_place("steady", added)
+                        kept.discard(added)
+                        removed.add(added)
+                    frame += 1
+
+        def writes(work):
+            try:
+                work()
+            except (ApiError, httpx.HTTPError) as error:
+                broken.append(f"{work.__name__}: {error!r}")
+
+        workers = [threading.Thread(target=queries, args=(n,)) for n in range(clients)]
+        workers += [threading.Thread(target=writes, args=(work,))
+                    for work in (build_again_and_again, delete_and_create_again, add_and_delete_places)]
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join()
+        assert not broken, broken[:5]
+        assert not {status for status in statuses if status >= 500}, statuses
+        assert set(statuses) <= {200, 404, 409}, statuses
+        assert statuses[200] > clients, statuses
+        assert builds[0] == "succeeded" and builds[-1] in ("succeeded", "cancelled"), builds
+        assert admin.get_database("built-0").places == 400
+        assert kept and removed
+        for place in kept:
+            assert admin.get_place("steady", place).frame >= 100
+        for place in removed:
+            with pytest.raises(ApiError) as gone:
+                admin.get_place("steady", place)
+            assert gone.value.status == 404

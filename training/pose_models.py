@@ -5,6 +5,7 @@ scene-coordinate model (`scr.json`, `lidarplace.training.scene_coordinates`), ea
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 from lidarplace.models.apr import PoseRegressor
@@ -31,16 +32,21 @@ def load_pose_model(folder: str | os.PathLike) -> PoseModel:
 
 
 def attach_to_database(checkpoint: str | os.PathLike, database_path: str | os.PathLike) -> Path:
-    """Copy a checkpoint into the database folder, replacing the one there (of either kind)."""
+    """Copy a checkpoint into the database folder, replacing the one there (of either kind) by renaming a
+    complete copy into place: a reader finds the old model, for an instant none, or the new one, never a mix."""
     load_pose_model(checkpoint)  # refuse a broken checkpoint before touching the database
     source, target = Path(checkpoint), Path(database_path) / DATABASE_FOLDER
-    target.mkdir(parents=True, exist_ok=True)
+    staging, old = target.with_name(f".{DATABASE_FOLDER}.new"), target.with_name(f".{DATABASE_FOLDER}.old")
+    for leftover in (staging, old):  # of an attachment that a crash interrupted
+        shutil.rmtree(leftover, ignore_errors=True)
+    staging.mkdir()
     meta = next(name for name in (scene_coordinates.META, apr.META) if (source / name).is_file())
-    write_atomic(target / WEIGHTS, (source / WEIGHTS).read_bytes())
-    for other in METAS:
-        if other != meta:
-            (target / other).unlink(missing_ok=True)
-    write_atomic(target / meta, (source / meta).read_bytes())
+    for name in (WEIGHTS, meta):
+        write_atomic(staging / name, (source / name).read_bytes())
+    if target.exists():
+        target.rename(old)
+    staging.rename(target)
+    shutil.rmtree(old, ignore_errors=True)
     return target
 
 

@@ -7,6 +7,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from lidarplace.models.encoder import available_encoders
 from lidarplace.service.auth import require_read, require_write
+from lidarplace.service.errors import NotFound
 from lidarplace.service.routers.common import databases_of, settings_of
 from lidarplace.service.schemas import DatabaseCreate, DatabaseInfo, EncoderIdentity
 
@@ -15,10 +16,10 @@ router = APIRouter(prefix="/v1", tags=["databases"])
 
 def database_info(request: Request, name: str) -> DatabaseInfo:
     databases = databases_of(request)
-    database = databases.reader(name)
-    return DatabaseInfo(name=name, places=len(database), sessions=database.sessions(),
-                        encoder=EncoderIdentity(**database.manifest["encoder"]), index_type=database.index_kind,
-                        size_bytes=databases.size_bytes(name))
+    with databases.reading(name) as database:
+        return DatabaseInfo(name=name, places=len(database), sessions=database.sessions(),
+                            encoder=EncoderIdentity(**database.manifest["encoder"]),
+                            index_type=database.index_kind, size_bytes=databases.size_bytes(name))
 
 
 @router.get("/encoders", dependencies=[Depends(require_read)])
@@ -36,7 +37,13 @@ async def create_database(request: Request, body: DatabaseCreate) -> DatabaseInf
 
 @router.get("/databases", dependencies=[Depends(require_read)])
 def list_databases(request: Request) -> list[DatabaseInfo]:
-    return [database_info(request, name) for name in databases_of(request).names()]
+    listed = []
+    for name in databases_of(request).names():
+        try:
+            listed.append(database_info(request, name))
+        except NotFound:  # deleted since it was listed
+            continue
+    return listed
 
 
 @router.get("/databases/{name}", dependencies=[Depends(require_read)])

@@ -60,7 +60,8 @@ async def add_places(
     format: str | None = Query(None, description="Scan format; default: from the content type or the bytes."),
 ) -> PlacesAdded:
     databases = databases_of(request)
-    databases.reader(name)  # 404 before reading a body for nothing
+    with databases.reading(name):  # 404 before reading a body for nothing
+        pass
     if (request.headers.get("content-type") or "").startswith("multipart/form-data"):
         batch = await _batch(request, format)
     else:
@@ -76,7 +77,8 @@ async def add_places(
 
 def _store(request, name, batch, poses) -> PlacesAdded:
     databases, limit = databases_of(request), settings_of(request).max_points
-    encoder = databases.encoder(databases.reader(name))
+    with databases.reading(name) as database:
+        encoder = databases.encoder(database)
     decoding = time.perf_counter()
     scans = [decode_body(data, chosen, limit, source) for data, chosen, source, _ in batch]
     encoding = time.perf_counter()
@@ -99,7 +101,8 @@ def _store(request, name, batch, poses) -> PlacesAdded:
 
 def _place(request: Request, name: str, place_id: int):
     try:
-        return databases_of(request).reader(name).get(place_id)
+        with databases_of(request).reading(name) as database:
+            return database.get(place_id)
     except PlaceError:
         raise NotFound(f"database {name!r} has no place with id {place_id}") from None
 

@@ -62,15 +62,15 @@ async def query(
         raise Unprocessable(f"top_n is {top_n}; at most {settings.max_top_n} (setting max_top_n)")
     where = place_filter(session, time_from, time_to, near_x, near_y, radius)
     databases = databases_of(request)
-    database = databases.reader(name)
-    encoder = databases.encoder(database)
-    chosen = scan_format(format, request.headers.get("content-type"))
-    body = await request.body()
-    if verify_top is None:
-        verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
-    pose_model = databases.pose_model(name, database)
-    return await run_in_threadpool(_answer, name, database, encoder, body, chosen, settings, top_n, where,
-                                   min(verify_top, top_n), pose_model)
+    with databases.reading(name) as database:
+        encoder = databases.encoder(database)
+        chosen = scan_format(format, request.headers.get("content-type"))
+        body = await request.body()
+        if verify_top is None:
+            verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
+        pose_model = databases.pose_model(name, database)
+        return await run_in_threadpool(_answer, name, database, encoder, body, chosen, settings, top_n, where,
+                                       min(verify_top, top_n), pose_model)
 
 
 def _verified(located) -> PoseEstimate | None:
