@@ -24,7 +24,7 @@ from lidarplace.index.errors import DatabaseError
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.store import PlaceFilter
 from lidarplace.index.verify import Calibration, RegistrationConfig, Verification, verify
-from lidarplace.models.encoder import Encoder, EncoderError, encoder_from_identity
+from lidarplace.models.encoder import Description, Encoder, EncoderError, encoder_from_identity
 from lidarplace.scans.sequence import Sequence
 
 APR_SEARCH_RADIUS = 10.0  # metres around the APR position searched when no retrieved place verifies
@@ -80,15 +80,17 @@ def database_encoder(database: PlaceDatabase) -> Encoder:
 def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int = 5, verify_top: int = 3,
            scans: PlaceScans | None = None, calibration: Calibration | None = None,
            config: RegistrationConfig = RegistrationConfig(), pose_model: PoseModel | None = None,
-           where: PlaceFilter | None = None) -> Located:
-    """Top-`k` places of a scan, the first `verify_top` of them registered, and the query's pose."""
+           where: PlaceFilter | None = None, description: Description | None = None) -> Located:
+    """Top-`k` places of a scan, the first `verify_top` of them registered, and the query's pose; with
+    `description`, the encoder's description of `points` computed already."""
     if int(verify_top) != verify_top or not 0 <= verify_top <= k:
         raise DatabaseError(f"verify_top must be an integer in [0, k={k}], got {verify_top}")
     scans = scans or PlaceScans(database.path)
     calibration = calibration or Calibration.load(database.path)
     seconds = {}
     start = time.perf_counter()
-    description = encoder.describe(points)
+    if description is None:
+        description = encoder.describe(points)
     seconds["describe"] = time.perf_counter() - start
     start = time.perf_counter()
     matches = database.search_descriptions(encoder, [description], k=k, where=where)[0]

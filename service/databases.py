@@ -16,6 +16,7 @@ from lidarplace.index import PlaceDatabase
 from lidarplace.index.database import SQLITE, read_manifest
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Encoder
+from lidarplace.service.batching import EncodeBatcher
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
 from lidarplace.service.errors import Conflict, NotFound
 from lidarplace.service.schemas import NAME_PATTERN
@@ -49,11 +50,11 @@ def _load_pose_model(folder: Path):
 
 
 class Databases:
-    def __init__(self, root: Path):
-        self.root = root
+    def __init__(self, root: Path, settings: Settings):
+        self.root, self.settings = root, settings
         self._mutex = threading.Lock()
         self._readers: dict[str, _Handle] = {}
-        self._encoders: dict[str, Encoder] = {}
+        self._batchers: dict[str, EncodeBatcher] = {}
         self._pose_models: dict[str, tuple] = {}  # name -> (folder mtime, the database's APR model or None)
         self._write_locks: dict[str, threading.Lock] = {}
 
@@ -128,14 +129,23 @@ class Databases:
 
     def encoder(self, database: PlaceDatabase) -> Encoder:
         """The encoder that built `database` (cached by its config hash)."""
+        return self.batcher(database).encoder
+
+    def batcher(self, database: PlaceDatabase) -> EncodeBatcher:
+        """The one thread that encodes the query scans of every database of `database`'s encoder."""
         config_hash = database.manifest["encoder"]["config_hash"]
         with self._mutex:
-            encoder = self._encoders.get(config_hash)
-        if encoder is None:
+            batcher = self._batchers.get(config_hash)
+        if batcher is None:
             encoder = database_encoder(database.path, database.manifest)
             with self._mutex:
-                self._encoders[config_hash] = encoder
-        return encoder
+                batcher = self._batchers.get(config_hash)
+                if batcher is None:
+                    settings = self.settings
+                    batcher = EncodeBatcher(encoder, settings.encode_max_batch, settings.encode_max_queued,
+                                            settings.encode_wait_ms / 1e3, settings.encode_threads)
+                    self._batchers[config_hash] = batcher
+        return batcher
 
     def pose_model(self, name: str, database: PlaceDatabase):
         """The map-free pose model the database carries (`train-pose --db`), or None; loaded again
@@ -197,3 +207,6 @@ class Databases:
             for handle in self._readers.values():
                 self._retire(handle)
             self._readers = {}
+            batchers, self._batchers = list(self._batchers.values()), {}
+        for batcher in batchers:
+            batcher.close()

@@ -67,6 +67,8 @@ def error_body(kind: str, detail) -> dict:
 
 def _respond(error: ApiError) -> JSONResponse:
     headers = {"WWW-Authenticate": "ApiKey"} if error.status == 401 else None
+    if getattr(error, "retry_after_s", None):
+        headers = {"Retry-After": str(error.retry_after_s)}
     return JSONResponse(error_body(error.kind, error.detail), status_code=error.status, headers=headers)
 
 

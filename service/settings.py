@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from functools import cached_property
 from pathlib import Path
 
@@ -24,6 +25,13 @@ class Settings(BaseSettings):
     search_threads: int = Field(1, ge=1, description="FAISS OpenMP threads; requests run in parallel threads "
                                                    "already, and more OpenMP threads per search made it 10x "
                                                    "slower on a busy 2-core machine (benchmarks/service.py).")
+    encode_threads: int = Field(os.cpu_count() or 1, ge=1, description="torch threads of the one thread per "
+                                "encoder that encodes every query's scan.")
+    encode_max_batch: int = Field(16, ge=1, description="Most query scans encoded in one forward pass.")
+    encode_max_queued: int = Field(64, ge=1, description="Query scans that may wait for an encoder; past them a "
+                                   "query is answered 503 with Retry-After.")
+    encode_wait_ms: float = Field(0.0, ge=0, le=100, description="How long a batch waits for more scans once "
+                                  "the first arrived; 0: it takes what queued while the last batch ran.")
     default_top_n: int = Field(5, ge=1)
     max_top_n: int = Field(100, ge=1)
 

@@ -63,13 +63,13 @@ async def query(
     where = place_filter(session, time_from, time_to, near_x, near_y, radius)
     databases = databases_of(request)
     with databases.reading(name) as database:
-        encoder = databases.encoder(database)
+        batcher = databases.batcher(database)
         chosen = scan_format(format, request.headers.get("content-type"))
         body = await request.body()
         if verify_top is None:
             verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
         pose_model = databases.pose_model(name, database)
-        return await run_in_threadpool(_answer, name, database, encoder, body, chosen, settings, top_n, where,
+        return await run_in_threadpool(_answer, name, database, batcher, body, chosen, settings, top_n, where,
                                        min(verify_top, top_n), pose_model)
 
 
@@ -99,7 +99,7 @@ def _verification(candidate) -> Verification | None:
                         inlier_rmse_m=registration.inlier_rmse, world_T_query=pose_list(candidate.world_T_query))
 
 
-def _answer(name, database, encoder, body, chosen, settings, top_n, where, verify_top, pose_model) -> QueryResult:
+def _answer(name, database, batcher, body, chosen, settings, top_n, where, verify_top, pose_model) -> QueryResult:
     faiss.omp_set_num_threads(settings.search_threads)  # OpenMP's thread count is per calling thread
     clock = [time.perf_counter()]
 
@@ -112,10 +112,12 @@ def _answer(name, database, encoder, body, chosen, settings, top_n, where, verif
     timings["decode"] = lap()
     points = np.ascontiguousarray(scan.points)  # finite float32 already; encoders crop and voxelise themselves
     timings["preprocess"] = lap()
+    description = batcher.describe(points)
+    timings["encode"] = lap()
     if verify_top or pose_model is not None:
         try:
-            located = locate(database, encoder, points, k=top_n, verify_top=verify_top, where=where,
-                             pose_model=pose_model)
+            located = locate(database, batcher.encoder, points, k=top_n, verify_top=verify_top, where=where,
+                             pose_model=pose_model, description=description)
         except (DatabaseError, VerificationError) as error:
             raise Conflict(f"cannot verify the top places of database {name!r}: {error}; pass verify_top=0 "
                            "for places without a pose") from None
@@ -123,17 +125,14 @@ def _answer(name, database, encoder, body, chosen, settings, top_n, where, verif
             raise MalformedScan(f"database {name!r}'s pose model cannot use this scan: {error}") from None
         lap()
         seconds = located.seconds
-        timings.update(encode=1e3 * seconds["describe"], search=1e3 * seconds["search"],
-                       verify=1e3 * seconds["registration"])
+        timings.update(search=1e3 * seconds["search"], verify=1e3 * seconds["registration"])
         if "apr" in seconds:
             timings["apr"] = 1e3 * seconds["apr"]
         found = located.matches
         estimates = PoseEstimates(verified=_verified(located), apr=_apr(located))
         checked = {c.match.id: c for c in located.verification.candidates}
     else:
-        description = encoder.describe(points)
-        timings["encode"] = lap()
-        found = database.search_descriptions(encoder, [description], k=top_n, where=where)[0]
+        found = database.search_descriptions(batcher.encoder, [description], k=top_n, where=where)[0]
         timings["search"] = lap()
         estimates, checked = PoseEstimates(), {}
         timings["verify"] = 0.0
