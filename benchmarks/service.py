@@ -1,15 +1,24 @@
-"""Query latency of the HTTP service against databases of 10k and 100k places, beside the same query in-process.
+"""Query latency and throughput of the HTTP service, beside the same steps in-process, for the default
+encoder (bspr) and ScanContext, with 1, 4 and 16 clients, with and without a build job running.
 
-Starts uvicorn on 127.0.0.1 (a free port) over a temporary data directory, fills databases with ScanContext
-places (the default encoder), and sends the 121,618-point KITTI 00 scan 000094 as the query. Prints p50, p95
-and p99 latency and throughput for 1, 4 and 16 concurrent clients, and the in-process latency of the same
-query (decode, check, encode, search: what the route runs) with HTTP overhead as a ratio of p50s.
+Starts uvicorn on 127.0.0.1 (a free port) with its default settings over a temporary data directory holding:
+- `bspr`: the demo's session 00 (10 simulated HDL-64 scans, `lidarplace.service.demo`) built with the default
+  encoder, no place scans and no pose model, queried with the demo's session-01 scans (about 120k points);
+- `scancontext-N`: N ScanContext places (default 10k and 100k), queried with the 121,618-point KITTI 00 scan
+  000094;
+- `demo`: the demo database as `make serve` builds it (place scans and pose model), queried as the README
+  does (default verify_top: one registration, and the map-free pose).
+For each database and number of clients it prints p50, p95 and p99 latency, queries a second, the 5xx answers
+and connection errors, the in-process p50 of what the route runs (decode, encode on one thread, search; for
+`demo` that is left out) and HTTP over in-process; then, per database, the throughput at 16 clients over the
+best of 1-16 and p99 over p50 at 16. `--build` repeats every level while build jobs encode a 4000-point
+street sequence with bspr into another database (one after the other, in the service's job worker).
 
-    .venv/bin/python benchmarks/service.py [--sizes 10000 100000] [--requests 64]
+    .venv/bin/python benchmarks/service.py [--sizes 10000 100000] [--requests 64] [--build]
 
-Places are the fixture scans' ScanContext matrices with their columns rolled (yaw) and noise added, so the
-re-ranking sees realistic payloads; their ring keys are recomputed from the perturbed matrices, as the encoder
-defines them. Numbers on a shared machine are noisy: compare the ratios.
+Places of `scancontext-N` are the fixture scans' ScanContext matrices with their columns rolled (yaw) and noise
+added, so the re-ranking sees realistic payloads; their ring keys are recomputed from the perturbed matrices, as
+the encoder defines them. Numbers on a shared machine are noisy: compare the ratios, on an idle machine.
 """
 
 from __future__ import annotations
@@ -20,30 +29,36 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import faiss
 import httpx
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from test_service_support import Server  # noqa: E402
+from test_service_support import Server, write_street  # noqa: E402
 
 from lidarplace.index import Place, PlaceDatabase  # noqa: E402
-from lidarplace.models.encoder import get_encoder, l2_normalise  # noqa: E402
+from lidarplace.index.build import build_database  # noqa: E402
+from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder, l2_normalise  # noqa: E402
+from lidarplace.service import demo  # noqa: E402
 from lidarplace.service.auth import hash_key  # noqa: E402
 from lidarplace.service.scans import decode_body  # noqa: E402
 from lidarplace.service.settings import Settings  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "real"
-QUERY = DATA / "kitti00" / "000094.bin"
+KITTI_QUERY = DATA / "kitti00" / "000094.bin"
 BASES = sorted((DATA / "kitti00").glob("*.bin")) + sorted((DATA / "kitti08_pair").glob("*.bin"))
 BATCH = 5000
+KEY = "bench"
 
 
-def fill(path: Path, count: int, encoder, rng: np.random.Generator) -> None:
+def fill_scancontext(path: Path, count: int, rng: np.random.Generator) -> None:
+    encoder = get_encoder("scancontext")
     contexts = np.stack([encoder.describe(np.fromfile(p, dtype=np.float32).reshape(-1, 4)).payload for p in BASES])
     with PlaceDatabase.create(path, encoder) as database:
         for start in range(0, count, BATCH):
@@ -64,74 +79,132 @@ def percentiles(latencies: list[float]) -> tuple[float, float, float]:
     return float(p50), float(p95), float(p99)
 
 
-def in_process(path: Path, encoder, body: bytes, requests: int) -> list[float]:
-    faiss.omp_set_num_threads(Settings().search_threads)  # as the service runs it
+def in_process(path: Path, bodies: list[bytes], requests: int) -> float:
+    """p50 (ms) of the route's steps on this thread, with the service's thread settings."""
+    settings = Settings()
+    faiss.omp_set_num_threads(settings.search_threads)
+    torch.set_num_threads(settings.encode_threads)
     database = PlaceDatabase.open(path)
+    encoder = get_encoder(database.manifest["encoder"]["name"])
     latencies = []
-    for _ in range(requests + 3):
+    for index in range(requests + 3):
         started = time.perf_counter()
-        scan = decode_body(body, None, 2_000_000, "query")
+        scan = decode_body(bodies[index % len(bodies)], None, settings.max_points, "query")
         description = encoder.describe(np.ascontiguousarray(scan.points))
         database.search_descriptions(encoder, [description], k=5)
         latencies.append(time.perf_counter() - started)
     database.close()
-    return latencies[3:]  # warm
+    return percentiles(latencies[3:])[0]  # warm
 
 
-def over_http(url: str, name: str, body: bytes, clients: int, requests: int) -> tuple[list[float], float]:
-    latencies, lock = [], threading.Lock()
+def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: int, params: dict) -> dict:
+    latencies, server_errors, broken, lock = [], [0], [0], threading.Lock()
 
-    def run(count: int) -> None:
+    def run(count: int, offset: int) -> None:
         with httpx.Client(base_url=url, timeout=120) as client:
-            for _ in range(count):
+            for index in range(count):
                 started = time.perf_counter()
-                response = client.post(f"/v1/databases/{name}/query", content=body,
-                                       headers={"content-type": "application/x-kitti-bin"})
+                try:
+                    body = bodies[(offset + index) % len(bodies)]
+                    response = client.post(f"/v1/databases/{name}/query", content=body, params=params,
+                                           headers={"content-type": "application/x-kitti-bin"})
+                except httpx.HTTPError:
+                    with lock:
+                        broken[0] += 1
+                    continue
                 elapsed = time.perf_counter() - started
-                assert response.status_code == 200 and len(response.json()["matches"]) == 5, response.text
                 with lock:
-                    latencies.append(elapsed)
+                    if response.status_code >= 500:
+                        server_errors[0] += 1
+                    else:
+                        assert response.status_code == 200 and len(response.json()["matches"]) == 5, response.text
+                        latencies.append(elapsed)
 
-    run(2)  # warm the server's handle and encoder
+    run(2, 0)  # warm the server's handle and encoder
     latencies.clear()
-    threads = [threading.Thread(target=run, args=(requests // clients,)) for _ in range(clients)]
+    threads = [threading.Thread(target=run, args=(max(1, requests // clients), n)) for n in range(clients)]
     started = time.perf_counter()
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
-    return latencies, len(latencies) / (time.perf_counter() - started)
+    p50, p95, p99 = percentiles(latencies)
+    return {"p50": p50, "p95": p95, "p99": p99, "throughput": len(latencies) / (time.perf_counter() - started),
+            "5xx": server_errors[0], "broken": broken[0]}
+
+
+class Builds:
+    """Build jobs one after another, each into a new database, while the block runs."""
+
+    def __init__(self, url: str):
+        self.url, self.stop, self.started = url, threading.Event(), 0
+        self.thread = threading.Thread(target=self._run)
+
+    def _run(self) -> None:
+        with httpx.Client(base_url=self.url, headers={"x-api-key": KEY}, timeout=120) as client:
+            while not self.stop.is_set():
+                self.started += 1
+                job = client.post("/v1/jobs", json={"kind": "build", "params": {
+                    "sequence": "load", "database": f"load-{self.started}", "batch_size": 8}}).json()
+                while not self.stop.is_set() and client.get(f"/v1/jobs/{job['id']}").json()["state"] in (
+                        "queued", "running"):
+                    time.sleep(0.5)
+                client.delete(f"/v1/jobs/{job['id']}")  # 409 where it ended already
+
+    def __enter__(self) -> Builds:
+        self.thread.start()
+        time.sleep(3)  # the worker has started encoding
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
-    parser.add_argument("--requests", type=int, default=64, help="Queries per concurrency level.")
+    parser.add_argument("--requests", type=int, default=64, help="Queries per database and number of clients.")
+    parser.add_argument("--build", action="store_true", help="Also measure while build jobs run.")
     args = parser.parse_args()
-    encoder = get_encoder("scancontext")
-    body = QUERY.read_bytes()
     rng = np.random.default_rng(0)
-    print(f"query: {QUERY.name}, {len(body) // 16} points; encoder scancontext; cpus {os.cpu_count()}")
+    print(f"cpus {os.cpu_count()}; service settings: defaults")
     with tempfile.TemporaryDirectory(prefix="lidarplace-bench-") as folder:
         data = Path(folder) / "var"
+        sequences = data / "sequences"
+        demo.create_demo(Settings(data=data))  # as `make serve` makes it on first start
+        build_database(sequences / "demo/00", data / "databases/bspr", get_encoder(DEFAULT_ENCODER), session="00")
+        demo_scans = [p.read_bytes() for p in sorted((sequences / "demo/01/velodyne").glob("*.bin"))]
+        databases = {"bspr": demo_scans}
         for size in args.sizes:
             started = time.perf_counter()
-            fill(data / "databases" / f"db{size}", size, encoder, rng)
-            print(f"filled db{size}: {size} places in {time.perf_counter() - started:.1f} s")
-        key = "bench"
-        with Server(data, api_key_hashes=f'["{hash_key(key)}"]') as server:
-            print(f"\n{'places':>8} {'clients':>7} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'q/s':>7} "
-                  f"{'in-process p50':>15} {'HTTP/in-process':>16}")
-            for size in args.sizes:
-                name = f"db{size}"
-                local = percentiles(in_process(data / "databases" / name, encoder, body, args.requests // 2))[0]
-                for clients in (1, 4, 16):
-                    latencies, throughput = over_http(server.url, name, body, clients, args.requests)
-                    p50, p95, p99 = percentiles(latencies)
-                    print(f"{size:>8} {clients:>7} {p50:>8.1f} {p95:>8.1f} {p99:>8.1f} {throughput:>7.1f} "
-                          f"{local:>15.1f} {p50 / local:>16.2f}")
-                info = httpx.get(f"{server.url}/v1/databases/{name}").json()
-                print(f"{'':>8} index {info['index_type']}, {info['size_bytes'] / 1e6:.0f} MB on disk")
+            fill_scancontext(data / "databases" / f"scancontext-{size}", size, rng)
+            print(f"filled scancontext-{size}: {size} places in {time.perf_counter() - started:.1f} s")
+            databases[f"scancontext-{size}"] = [KITTI_QUERY.read_bytes()]
+        if args.build:
+            write_street(sequences / "load", 2000, points=4000)
+        points = {name: len(bodies[0]) // 16 for name, bodies in databases.items()}
+        local = {name: in_process(data / "databases" / name, bodies, args.requests // 2)
+                 for name, bodies in databases.items()}
+        with Server(data, demo="true", api_key_hashes=f'["{hash_key(KEY)}"]') as server:
+            print(f"\n{'database':<20} {'points':>7} {'clients':>7} {'build':>5} {'p50 ms':>8} {'p95 ms':>8} "
+                  f"{'p99 ms':>8} {'q/s':>6} {'5xx':>4} {'conn':>4} {'in-proc p50':>11} {'HTTP/in-proc':>12}")
+            for name, bodies in {**databases, "demo": demo_scans}.items():
+                params = {"verify_top": 0} if name != "demo" else {}
+                for building in (False, True) if args.build else (False,):
+                    rows = {}
+                    with Builds(server.url) if building else nullcontext():
+                        for clients in (1, 4, 16):
+                            rows[clients] = row = over_http(server.url, name, bodies, clients, args.requests, params)
+                            reference = local.get(name)
+                            ratio = f"{row['p50'] / reference:>12.2f}" if reference else f"{'-':>12}"
+                            print(f"{name:<20} {points.get(name, len(bodies[0]) // 16):>7} {clients:>7} "
+                                  f"{'yes' if building else 'no':>5} {row['p50']:>8.1f} {row['p95']:>8.1f} "
+                                  f"{row['p99']:>8.1f} {row['throughput']:>6.1f} {row['5xx']:>4} {row['broken']:>4} "
+                                  f"{reference or float('nan'):>11.1f} {ratio}")
+                    best = max(row["throughput"] for row in rows.values())
+                    print(f"{'':<20} 16 clients: throughput {rows[16]['throughput'] / best:.2f} of the best, "
+                          f"p99 {rows[16]['p99'] / rows[16]['p50']:.2f} x p50")
 
 
 if __name__ == "__main__":
