@@ -39,7 +39,7 @@ def attach_to_database(checkpoint: str | os.PathLike, database_path: str | os.Pa
     staging, old = target.with_name(f".{DATABASE_FOLDER}.new"), target.with_name(f".{DATABASE_FOLDER}.old")
     for leftover in (staging, old):  # of an attachment that a crash interrupted
         shutil.rmtree(leftover, ignore_errors=True)
-    staging.mkdir()
+    staging.mkdir(parents=True)
     meta = next(name for name in (scene_coordinates.META, apr.META) if (source / name).is_file())
     for name in (WEIGHTS, meta):
         write_atomic(staging / name, (source / name).read_bytes())
