@@ -6,6 +6,7 @@ verified poses (all queries and where top-1 is right, by revisit kind), the prec
 verification, and milliseconds per query for description + search, APR and registration.
 
     .venv/bin/python benchmarks/pose.py --out /tmp/pose-bench [--frames 120] [--apr-epochs 80] [--threads 1]
+        [--registration small-gicp|gicp|point-to-plane] [--recalibrate]
 
 The APR's own benchmark (held-out worlds, hku_1, confidence) is `benchmarks/apr.py`.
 """
@@ -26,7 +27,7 @@ from lidarplace.index.calibrate import Tolerance, calibrate_database
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.localise import database_encoder, locate_sequence
 from lidarplace.index.place_scans import keep_place_scans
-from lidarplace.index.verify import Calibration
+from lidarplace.index.verify import METHODS, Calibration, RegistrationConfig
 from lidarplace.models.scancontext import ScanContext
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import open_sequence
@@ -53,8 +54,12 @@ def main() -> None:
     parser.add_argument("--verify-top", type=int, default=3)
     parser.add_argument("--recalibrate", action="store_true", help="calibrate again even if the db has one")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--registration", choices=METHODS, default=RegistrationConfig().method,
+                        help="registration method of calibration and queries (with another than the db's "
+                             "calibration was fitted with, pass --recalibrate)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    registration = RegistrationConfig(method=args.registration)
     out = args.out
     started = time.perf_counter()
     if not (out / "sim" / "world.json").is_file():
@@ -68,7 +73,8 @@ def main() -> None:
     started = time.perf_counter()
     calibration = Calibration.load(db)
     if not calibration.calibrated or args.recalibrate:
-        calibration = calibrate_database(db, out / "sim" / "01", every=2)
+        calibration = calibrate_database(db, out / "sim" / "01", every=2, config=registration)
+    print(f"registration: {args.registration}, voxels {registration.voxel_sizes}")
     print(f"calibrated on session 01 ({time.perf_counter() - started:.0f} s): "
           f"{json.dumps(calibration.report)}")
     pose_model = None
@@ -84,7 +90,7 @@ def main() -> None:
     query = open_sequence(out / "sim" / "02")
     with PlaceDatabase.open(db) as database:
         located = locate_sequence(database, database_encoder(database), query, k=5, verify_top=args.verify_top,
-                                  pose_model=pose_model)
+                                  pose_model=pose_model, config=registration)
     estimates, top1 = estimates_from_located(located)
     result = evaluate_poses(query.poses, estimates, top1)
     map_positions = open_sequence(out / "sim" / "00").poses[:, :2, 3]

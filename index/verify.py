@@ -3,10 +3,11 @@
 For each candidate place the query scan is registered onto the place's scan (both voxel-downsampled):
 1. initial yaw: the one the encoder's re-ranking reported (ScanContext's column shift), else ScanContext's
    shift computed here on the two clouds, else a given prior (an APR estimate);
-2. coarse-to-fine ICP (open3d generalised ICP or point-to-plane) over `voxel_sizes`, the correspondence
-   distance `distance_factor` voxels at each level;
-3. fitness (share of query points with a place point within `fitness_distance`) and inlier RMSE at the finest
-   level.
+2. coarse-to-fine ICP over `voxel_sizes`, the correspondence distance `distance_factor` voxels at each level:
+   small_gicp's generalised ICP (its voxel-grid sampling, KD-trees and covariances, on `threads` threads) or
+   open3d's generalised ICP or point-to-plane;
+3. the same for every method, on the two clouds as given: fitness (share of query points with a place point
+   within `fitness_distance`), inlier RMSE and the 6x6 information matrix of those correspondences.
 
 The result is place_T_query (maps query points into the place's sensor frame); the query's world pose is
 world_T_place @ place_T_query. Conventions: yaw = atan2(R[1, 0], R[0, 0]) of place_T_query, which matches
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import small_gicp
 
 from lidarplace.index.database import Match
 from lidarplace.index.errors import DatabaseError
@@ -37,6 +39,10 @@ from lidarplace.scans.preprocess import as_cloud
 
 CALIBRATION_FILE = "pose_calibration.json"
 UNCALIBRATED_FITNESS = 0.6
+# "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
+VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
+METHODS = tuple(VOXEL_SIZES)
+COVARIANCE_NEIGHBOURS = 10  # small_gicp's default; 20 moved the KITTI poses by < 1 cm and took 1.2-1.6 times as long
 _registration = o3d.pipelines.registration
 
 
@@ -46,24 +52,27 @@ class VerificationError(ValueError):
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    voxel_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
+    voxel_sizes: tuple[float, ...] | None = None  # None: VOXEL_SIZES[method]
     distance_factor: float = 3.0
     iterations: int = 30
-    method: str = "point-to-plane"  # or "gicp"
+    method: str = "small-gicp"  # one of METHODS
     fitness_distance: float = 0.5
     # initial yaws tried at the coarsest level: the given one and evenly spaced turns from it; the fittest goes on
     yaw_hypotheses: int = 1
+    # small_gicp's and the quality measure's (open3d takes OpenMP's default, all cores); one, because its threads
+    # spin while they wait: where the other core is busy, two took 5 to 6 times as long (docs/pose.md)
+    threads: int = 1
 
     def __post_init__(self):
-        sizes = tuple(float(v) for v in self.voxel_sizes)
+        if self.method not in METHODS:
+            raise VerificationError(f"unknown ICP method {self.method!r}; expected one of {', '.join(METHODS)}")
+        sizes = tuple(float(v) for v in (VOXEL_SIZES[self.method] if self.voxel_sizes is None else self.voxel_sizes))
         if not sizes or any(not v > 0 for v in sizes):
             raise VerificationError(f"voxel_sizes must be positive metres, got {self.voxel_sizes}")
-        if self.method not in ("gicp", "point-to-plane"):
-            raise VerificationError(f"unknown ICP method {self.method!r}; expected 'gicp' or 'point-to-plane'")
         if not self.distance_factor > 0 or not self.fitness_distance > 0 or self.iterations < 1 \
-                or self.yaw_hypotheses < 1:
-            raise VerificationError("distance_factor, fitness_distance, iterations and yaw_hypotheses must be "
-                                    "positive")
+                or self.yaw_hypotheses < 1 or self.threads < 1:
+            raise VerificationError("distance_factor, fitness_distance, iterations, yaw_hypotheses and threads "
+                                    "must be positive")
         object.__setattr__(self, "voxel_sizes", sizes)
 
 
@@ -99,20 +108,22 @@ def scancontext_yaw(query: np.ndarray, place: np.ndarray) -> float:
     return float(reranked.yaws[0])
 
 
-def _cloud(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+def _check_sizes(voxel: float, query_points: int, place_points: int) -> None:
+    if query_points < 10 or place_points < 10:
+        raise VerificationError(
+            f"too few points to register at voxel {voxel} m ({query_points} query, {place_points} place); "
+            "expected at least 10 each"
+        )
+
+
+def _open3d_cloud(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[:, :3].astype(np.float64)))
     cloud = cloud.voxel_down_sample(voxel)
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel, max_nn=30))
     return cloud
 
 
-def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = None,
-             config: RegistrationConfig = RegistrationConfig()) -> Registration:
-    """Register the query cloud onto the place cloud (both sensor frames): place_T_query and its quality."""
-    query, place = as_cloud(query, "query cloud"), as_cloud(place, "place cloud")
-    start = time.perf_counter()
-    if initial_yaw is None:
-        initial_yaw = scancontext_yaw(query, place)
+def _open3d_icp(query: np.ndarray, place: np.ndarray, yaws: np.ndarray, config: RegistrationConfig) -> np.ndarray:
     if config.method == "gicp":
         estimation = _registration.TransformationEstimationForGeneralizedICP()
         icp = _registration.registration_generalized_icp
@@ -120,25 +131,75 @@ def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = N
         estimation = _registration.TransformationEstimationPointToPlane()
         icp = _registration.registration_icp
     criteria = _registration.ICPConvergenceCriteria(max_iteration=config.iterations)
-    turns = initial_yaw + 2.0 * np.pi * np.arange(config.yaw_hypotheses) / config.yaw_hypotheses
-    transform = yaw_matrix(initial_yaw)
-    for level, voxel in enumerate(config.voxel_sizes):
-        source, target = _cloud(query, voxel), _cloud(place, voxel)
-        if len(source.points) < 10 or len(target.points) < 10:
-            raise VerificationError(
-                f"too few points to register at voxel {voxel} m ({len(source.points)} query, "
-                f"{len(target.points)} place); expected at least 10 each"
-            )
-        starts = [yaw_matrix(yaw) for yaw in turns] if level == 0 else [transform]
+    starts = [yaw_matrix(yaw) for yaw in yaws]
+    for voxel in config.voxel_sizes:
+        source, target = _open3d_cloud(query, voxel), _open3d_cloud(place, voxel)
+        _check_sizes(voxel, len(source.points), len(target.points))
         results = [icp(source, target, config.distance_factor * voxel, start, estimation, criteria)
                    for start in starts]
-        transform = max(results, key=lambda result: result.fitness).transformation
-    quality = _registration.evaluate_registration(source, target, config.fitness_distance, transform)
-    information = _registration.get_information_matrix_from_point_clouds(
-        source, target, config.fitness_distance, transform)
-    return Registration(place_T_query=np.asarray(transform), fitness=float(quality.fitness),
-                        inlier_rmse=float(quality.inlier_rmse), initial_yaw=float(initial_yaw),
-                        information=np.asarray(information), seconds=time.perf_counter() - start)
+        starts = [max(results, key=lambda result: result.fitness).transformation]
+    return np.asarray(starts[0])
+
+
+def _small_gicp_cloud(points: np.ndarray, voxel: float, threads: int
+                      ) -> tuple[small_gicp.PointCloud, small_gicp.KdTree]:
+    # sampled on one thread: small_gicp's parallel sampling keeps a slightly different set of points each run
+    cloud = small_gicp.voxelgrid_sampling(points, voxel)
+    tree = small_gicp.KdTree(cloud, threads)
+    small_gicp.estimate_covariances(cloud, tree, COVARIANCE_NEIGHBOURS, threads)
+    return cloud, tree
+
+
+def _small_gicp_icp(query: np.ndarray, place: np.ndarray, yaws: np.ndarray, config: RegistrationConfig
+                    ) -> np.ndarray:
+    starts = [yaw_matrix(yaw) for yaw in yaws]
+    for voxel in config.voxel_sizes:
+        source, _ = _small_gicp_cloud(query, voxel, config.threads)
+        target, target_tree = _small_gicp_cloud(place, voxel, config.threads)
+        _check_sizes(voxel, source.size(), target.size())
+        results = [small_gicp.align(target, source, target_tree, start, "GICP",
+                                    max_correspondence_distance=config.distance_factor * voxel,
+                                    num_threads=config.threads, max_iterations=config.iterations)
+                   for start in starts]
+        starts = [max(results, key=lambda result: result.num_inliers).T_target_source]
+    return starts[0]
+
+
+def registration_quality(query: np.ndarray, place: np.ndarray, place_T_query: np.ndarray, distance: float,
+                         threads: int = 1) -> tuple[float, float, np.ndarray]:
+    """Fitness (share of query points with a place point within `distance` once moved by place_T_query), the
+    RMSE of those pairs, and their 6x6 information matrix as open3d's get_information_matrix_from_point_clouds
+    gives it: the sum of G^T G over the pairs' place points p, G = [-[p]x | I] (rotation x y z, translation)."""
+    query, place = np.asarray(query[:, :3], np.float64), np.asarray(place[:, :3], np.float64)
+    moved = query @ place_T_query[:3, :3].T + place_T_query[:3, 3]
+    nearest, squared = small_gicp.KdTree(place, threads).batch_knn_search(moved, 1, threads)
+    inliers = squared[:, 0] <= distance**2
+    if not inliers.any():
+        return 0.0, 0.0, np.zeros((6, 6))
+    pairs = place[nearest[inliers, 0].astype(np.int64)]
+    x, y, z = pairs.sum(axis=0)
+    information = np.zeros((6, 6))
+    information[:3, :3] = np.sum(pairs**2) * np.eye(3) - pairs.T @ pairs
+    information[:3, 3:] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
+    information[3:, :3] = information[:3, 3:].T
+    information[3:, 3:] = len(pairs) * np.eye(3)
+    return float(inliers.mean()), float(np.sqrt(squared[inliers, 0].mean())), information
+
+
+def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = None,
+             config: RegistrationConfig = RegistrationConfig()) -> Registration:
+    """Register the query cloud onto the place cloud (both sensor frames): place_T_query and its quality."""
+    query, place = as_cloud(query, "query cloud")[:, :3], as_cloud(place, "place cloud")[:, :3]
+    start = time.perf_counter()
+    if initial_yaw is None:
+        initial_yaw = scancontext_yaw(query, place)
+    yaws = initial_yaw + 2.0 * np.pi * np.arange(config.yaw_hypotheses) / config.yaw_hypotheses
+    icp = _small_gicp_icp if config.method == "small-gicp" else _open3d_icp
+    transform = icp(query.astype(np.float64), place.astype(np.float64), yaws, config)
+    fitness, rmse, information = registration_quality(query, place, transform, config.fitness_distance,
+                                                      config.threads)
+    return Registration(place_T_query=transform, fitness=fitness, inlier_rmse=rmse, initial_yaw=float(initial_yaw),
+                        information=information, seconds=time.perf_counter() - start)
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from lidarplace.index.verify import (
     RegistrationConfig,
     VerificationError,
     register,
+    registration_quality,
     scancontext_yaw,
     verify,
     yaw_matrix,
@@ -43,12 +44,34 @@ def test_scancontext_yaw_sign_matches_the_registration(kitti_pair):
     assert np.degrees(scancontext_yaw(place, query)) == pytest.approx(-150.0, abs=6.1)
 
 
-def test_gicp_agrees_with_point_to_plane(kitti_pair):
+def test_the_methods_agree(kitti_pair):
     query, place = kitti_pair
     gicp = register(query, place, config=RegistrationConfig(method="gicp", voxel_sizes=(1.0, 0.5)))
-    plane = register(query, place, config=RegistrationConfig(voxel_sizes=(1.0, 0.5)))
+    plane = register(query, place, config=RegistrationConfig(method="point-to-plane", voxel_sizes=(1.0, 0.5)))
     assert np.allclose(gicp.place_T_query[:3, 3], plane.place_T_query[:3, 3], atol=0.2)
     assert gicp.yaw == pytest.approx(plane.yaw, abs=np.radians(1.0))
+    small = register(query, place)  # small_gicp at its own voxels, 2 and 1 m
+    assert RegistrationConfig().method == "small-gicp" and RegistrationConfig().voxel_sizes == (2.0, 1.0)
+    plane = register(query, place, config=RegistrationConfig(method="point-to-plane"))
+    assert np.allclose(small.place_T_query[:3, 3], plane.place_T_query[:3, 3], atol=0.1)
+    assert small.yaw == pytest.approx(plane.yaw, abs=np.radians(0.3))
+    assert small.fitness == pytest.approx(plane.fitness, abs=0.01)
+
+
+def test_quality_is_open3ds_evaluation_and_information(kitti_pair):
+    import open3d as o3d
+
+    query, place = kitti_pair
+    transform = register(query, place).place_T_query
+    fitness, rmse, information = registration_quality(query, place, transform, 0.5)
+    source, target = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.astype(np.float64))) for c in kitti_pair)
+    registration = o3d.pipelines.registration
+    expected = registration.evaluate_registration(source, target, 0.5, transform)
+    assert fitness == pytest.approx(expected.fitness) and rmse == pytest.approx(expected.inlier_rmse)
+    expected = registration.get_information_matrix_from_point_clouds(source, target, 0.5, transform)
+    assert np.allclose(information, expected, rtol=1e-9)
+    fitness, rmse, information = registration_quality(query, place + 100.0, transform, 0.5)  # nothing within 0.5 m
+    assert fitness == 0.0 and rmse == 0.0 and not information.any()
 
 
 def test_known_transform_of_a_real_scan_is_recovered(kitti_pair):
@@ -85,8 +108,10 @@ def test_bad_input_is_refused(kitti_pair):
         register(np.zeros((0, 3), np.float32), kitti_pair[1])
     with pytest.raises(VerificationError, match="too few points"):
         register(np.zeros((5, 3), np.float32), kitti_pair[1])
-    with pytest.raises(VerificationError, match="ICP method"):
+    with pytest.raises(VerificationError, match="ICP method 'ndt'; expected one of small-gicp"):
         RegistrationConfig(method="ndt")
+    with pytest.raises(VerificationError, match="threads"):
+        RegistrationConfig(threads=0)
     with pytest.raises(VerificationError, match="voxel_sizes"):
         RegistrationConfig(voxel_sizes=(0.5, 0.0))
 
