@@ -5,9 +5,10 @@ run against ScanContext plus registration.
 Per world: wall time of this run (preparation included; 0 where the run folder held a finished training),
 training time and epochs, median and 90th-percentile position (m) and orientation (deg) errors of the model's
 answer on session 02, the share within 2 m and 5 deg, the calibrated confidence checked there (of
-the answers with confidence >= 0.9, how many are within 2 m and 5 deg), milliseconds per query, and a
-reliability plot (`reliability.png`) and the validation curve (`validation.png`) in the run folder. A run
-folder that holds a finished or interrupted training is resumed, not trained again.
+the answers with confidence >= 0.9, how many are within 2 m and 5 deg), milliseconds per query; in the run
+folder a reliability plot (`reliability.png`), the validation curve (`validation.png`) and a plan view of the
+test frames coloured by position error (`errors.png`). A run folder that holds a finished or interrupted
+training is resumed, not trained again.
 
 `--hku`: hku_1's frames before its revisits (the first 274) train the model and its last 40 frames (the
 revisits) are measured; no validation session exists there, so the last epoch is kept and the confidence is
@@ -79,7 +80,32 @@ def plot_reliability(confidence: np.ndarray, right: np.ndarray, path: Path, titl
     plt.close(figure)
 
 
-def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray]:
+def plot_error_map(train: np.ndarray, test: np.ndarray, poses: np.ndarray, path: Path, title: str) -> None:
+    """Plan view: the training session's positions, and each test frame coloured by its position error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    error = np.linalg.norm(poses[:, :2, 3] - test[:, :2, 3], axis=1)
+    figure, axis = plt.subplots(figsize=(7, 6))
+    axis.plot(train[:, 0, 3], train[:, 1, 3], "-", color="lightgrey", lw=4, label="training session")
+    band = np.digitize(error, [2.0, 6.0], right=True)
+    for index, (colour, label) in enumerate((("tab:green", "within 2 m"), ("tab:orange", "2-6 m"),
+                                            ("tab:red", "over 6 m"))):
+        chosen = band == index
+        axis.scatter(test[chosen, 0, 3], test[chosen, 1, 3], s=9, color=colour, label=f"{label}: {chosen.sum()}")
+    axis.set_aspect("equal")
+    axis.set_xlabel("x (m)")
+    axis.set_ylabel("y (m)")
+    axis.set_title(title, fontsize=9)
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
     poses, confidence, seconds = [], [], []
     for frame in range(len(sequence)):
         points = sequence.read(frame).points
@@ -90,7 +116,7 @@ def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray]:
         confidence.append(value)
     errors, right = summary(np.stack(poses), sequence.poses)
     result = {**errors, "frames": len(sequence), "ms_per_query": 1e3 * float(np.median(seconds))}
-    return result, np.asarray(confidence), right
+    return result, np.asarray(confidence), right, np.stack(poses)
 
 
 def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
@@ -109,9 +135,12 @@ def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
 def world_row(world: Path, args) -> dict:
     out = args.out / world.name
     regressor, sensor, wall = train([world / "00"], world / "01", out, args)
-    result, confidence, right = measure(regressor, open_sequence(world / "02"))
+    test = open_sequence(world / "02")
+    result, confidence, right, poses = measure(regressor, test)
     confident = confidence >= 0.9
     plot_reliability(confidence, right, out / "reliability.png", f"{world.name}, session 02")
+    plot_error_map(open_sequence(world / "00").poses, test.poses, poses, out / "errors.png",
+                   f"{world.name}: position error of each session-02 frame")
     return {"world": world.name, "sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
             "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"],
             "this_run_minutes": wall / 60, **result, "confident": int(confident.sum()),
@@ -131,7 +160,7 @@ def hku_rows(args) -> list[dict]:
         (folder / "world.json").write_text(json.dumps({"sensor": "livox-avia"}))
     test = open_sequence(folders["test"])
     regressor, sensor, wall = train([folders["train"]], None, args.out / "hku_1" / args.method, args)
-    result, _, _ = measure(regressor, test)
+    result, _, _, _ = measure(regressor, test)
     rows = [{"world": f"hku_1 {args.method}", "sensor": sensor, "this_run_minutes": wall / 60,
              "training_minutes": regressor.info["seconds"] / 60,
              "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"], **result}]

@@ -172,7 +172,7 @@ def train_pose(
     config: Path = typer.Option(None, help="JSON file of model config fields (ScrConfig or AprConfig) that replace "
                                            "the defaults."),
     sensor: str = typer.Option(None, help="Sensor profile of the map's scans (default: read from the data)."),
-    epochs: int = typer.Option(None, min=1, help="Passes over the training views (default: 6 for "
+    epochs: int = typer.Option(None, min=1, help="Passes over the training views (default: 14 for "
                                                  "scene-coordinates, 80 for apr)."),
     batch_size: int = typer.Option(16, min=2, help="Scans per step."),
     learning_rate: float = typer.Option(None, help="Peak learning rate of the cosine schedule (default: 1e-3 for "

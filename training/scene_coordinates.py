@@ -62,7 +62,7 @@ CACHE_VERSION = 1
 
 @dataclass(frozen=True)
 class ScrTrainingConfig:
-    epochs: int = 6
+    epochs: int = 14
     batch_size: int = 16
     learning_rate: float = 1e-3  # the peak of the cosine schedule
     weight_decay: float = 1e-4
