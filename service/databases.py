@@ -55,7 +55,7 @@ class Databases:
         self._mutex = threading.Lock()
         self._readers: dict[str, _Handle] = {}
         self._batchers: dict[str, EncodeBatcher] = {}
-        self._pose_models: dict[str, tuple] = {}  # name -> (folder mtime, the database's APR model or None)
+        self._pose_models: dict[str, tuple] = {}  # name -> (folder stamp, the database's pose model or None)
         self._write_locks: dict[str, threading.Lock] = {}
 
     def path(self, name: str) -> Path:

@@ -59,9 +59,6 @@ async def add_places(
     pose: str | None = Query(None, description="world_T_sensor, 12 (3x4) or 16 comma-separated row-major values."),
     format: str | None = Query(None, description="Scan format; default: from the content type or the bytes."),
 ) -> PlacesAdded:
-    databases = databases_of(request)
-    with databases.reading(name):  # 404 before reading a body for nothing
-        pass
     if (request.headers.get("content-type") or "").startswith("multipart/form-data"):
         batch = await _batch(request, format)
     else:

@@ -62,10 +62,12 @@ async def query(
         raise Unprocessable(f"top_n is {top_n}; at most {settings.max_top_n} (setting max_top_n)")
     where = place_filter(session, time_from, time_to, near_x, near_y, radius)
     databases = databases_of(request)
+    # the body first: an answer sent before the body is read makes the server drop the connection under a
+    # client still sending it (a reset connection instead of the 404)
+    body = await request.body()
     with databases.reading(name) as database:
         batcher = databases.batcher(database)
         chosen = scan_format(format, request.headers.get("content-type"))
-        body = await request.body()
         if verify_top is None:
             verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
         pose_model = databases.pose_model(name, database)
