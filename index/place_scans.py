@@ -20,7 +20,7 @@ import numpy as np
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.errors import DatabaseError
 from lidarplace.index.store import Place
-from lidarplace.scans.io import read_scan, write_atomic
+from lidarplace.scans.io import load_npy, read_scan, write_atomic
 from lidarplace.scans.preprocess import crop_range, voxel_downsample
 from lidarplace.scans.sequence import open_sequence
 
@@ -68,7 +68,7 @@ class PlaceScans:
         """The stored copy of the place's scan, else its source file, downsampled the same way."""
         path = self._path(place.session, place.frame)
         if path.is_file():
-            return np.load(path, allow_pickle=False)
+            return load_npy(path)
         if place.source is None or not Path(place.source).is_file():
             raise DatabaseError(
                 f"place ({place.session!r}, frame {place.frame}) has no stored scan copy and its source "

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lidarplace.index.errors import PlaceError
+from lidarplace.scans.io import load_npy
 
 SCHEMA_VERSION = 1
 
@@ -141,7 +142,7 @@ def encode_array(array: np.ndarray | None) -> bytes | None:
 
 
 def decode_array(blob: bytes | None) -> np.ndarray | None:
-    return None if blob is None else np.load(io.BytesIO(blob), allow_pickle=False)
+    return None if blob is None else load_npy(io.BytesIO(blob))
 
 
 def check_pose(pose: np.ndarray | None, what: str) -> np.ndarray | None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import io
 import os
 import tempfile
+import threading
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -238,12 +239,24 @@ def _from_array(array: np.ndarray, source: str, what: str):
     return array, ("x", "y", "z", "intensity")[: array.shape[1]], {}
 
 
+# numpy parses a .npy header with ast.literal_eval, which CPython 3.11 fails on when two threads run it at once
+# ("SystemError: AST constructor recursion depth mismatch", python/cpython#106905; seen as a 500 under 16
+# concurrent queries): every load on a thread that may run beside others holds this lock
+NPY_LOCK = threading.Lock()
+
+
+def load_npy(source) -> np.ndarray:
+    """`np.load` of one .npy file or buffer, without pickles, one thread at a time."""
+    with NPY_LOCK:
+        return np.load(source, allow_pickle=False)
+
+
 def _decode_npy(data: bytes, source: str):
-    return _from_array(np.load(io.BytesIO(data), allow_pickle=False), source, "array")
+    return _from_array(load_npy(io.BytesIO(data)), source, "array")
 
 
 def _decode_npz(data: bytes, source: str):
-    with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+    with NPY_LOCK, np.load(io.BytesIO(data), allow_pickle=False) as archive:
         names = list(archive.files)
         if "points" in names:
             return _from_array(archive["points"], source, "array 'points'")

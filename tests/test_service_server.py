@@ -289,7 +289,7 @@ def test_sixty_seconds_of_queries_while_databases_are_built_deleted_and_changed(
         for worker in workers:
             worker.join()
         assert len(broken) <= 1, broken[:5]
-        assert not {status for status in statuses if status >= 500}, statuses
+        assert not {status for status in statuses if status >= 500}, (statuses, server.log_tail())
         assert set(statuses) <= {200, 404, 409}, statuses
         assert statuses[200] > clients, statuses
         assert builds[0] == "succeeded" and builds[-1] in ("succeeded", "cancelled"), builds

@@ -51,16 +51,22 @@ class Server:
         self.env = {**os.environ, "LIDARPLACE_DATA": str(data), "LIDARPLACE_DEMO": "false",
                     **{f"LIDARPLACE_{key.upper()}": value for key, value in settings.items()}}
         self.process: subprocess.Popen | None = None
+        self.log = data.parent / f"server-{self.port}.log"  # a file, not a pipe: nobody reads it while it runs
+
+    def log_tail(self, characters: int = 4000) -> str:
+        return self.log.read_text(errors="replace")[-characters:] if self.log.is_file() else ""
 
     def start(self, timeout: float = 90.0) -> Server:
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "--factory", "lidarplace.service.app:create_app", "--host",
-             "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
-            env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        with self.log.open("ab") as log:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "uvicorn", "--factory", "lidarplace.service.app:create_app", "--host",
+                 "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+                env=self.env, stdout=subprocess.DEVNULL, stderr=log)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
-                raise RuntimeError(f"the server exited: {self.process.stderr.read().decode()[-2000:]}")
+                raise RuntimeError(f"the server exited: {self.log_tail(2000)}")
             try:
                 if httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200:
                     return self
@@ -80,8 +86,6 @@ class Server:
                 self.process.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.kill()
-        if self.process is not None:
-            self.process.stderr.close()
 
     def __enter__(self) -> Server:
         return self.start()
