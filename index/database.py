@@ -93,7 +93,7 @@ class PlaceDatabase:
         self._generation = 0
         self._snapshot_generation = -1
         self._closed = False
-        self._inode = _inode(path)
+        self._inode = sqlite_inode(path)
         if self._lock is not None:
             self._lock.acquire()
         try:
@@ -179,7 +179,7 @@ class PlaceDatabase:
             raise DatabaseError(f"{self.path}: the database is closed")
         connection = getattr(self._local, "connection", None)
         if connection is None:
-            if _inode(self.path) != self._inode:  # a thread's first read of a database deleted or rebuilt since
+            if sqlite_inode(self.path) != self._inode:  # a thread's first read of a database deleted or rebuilt since
                 raise DatabaseError(f"{self.path}: deleted or replaced since it was opened; open it again")
             connection = store.connect(self.path / SQLITE)
             self._local.connection = connection
@@ -468,7 +468,8 @@ def _publish_folder(path: Path, fill: Callable[[Path], None]) -> None:
         raise
 
 
-def _inode(path: Path) -> int | None:
+def sqlite_inode(path: Path) -> int | None:
+    """The inode of the database's SQLite file (another one for a database deleted and built again), or None."""
     try:
         return os.stat(path / SQLITE).st_ino
     except FileNotFoundError:

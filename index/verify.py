@@ -189,13 +189,14 @@ def registration_quality(query: np.ndarray, place: np.ndarray, place_T_query: np
 def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = None,
              config: RegistrationConfig = RegistrationConfig()) -> Registration:
     """Register the query cloud onto the place cloud (both sensor frames): place_T_query and its quality."""
-    query, place = as_cloud(query, "query cloud")[:, :3], as_cloud(place, "place cloud")[:, :3]
+    query = np.asarray(as_cloud(query, "query cloud")[:, :3], np.float64)
+    place = np.asarray(as_cloud(place, "place cloud")[:, :3], np.float64)
     start = time.perf_counter()
     if initial_yaw is None:
         initial_yaw = scancontext_yaw(query, place)
     yaws = initial_yaw + 2.0 * np.pi * np.arange(config.yaw_hypotheses) / config.yaw_hypotheses
     icp = _small_gicp_icp if config.method == "small-gicp" else _open3d_icp
-    transform = icp(query.astype(np.float64), place.astype(np.float64), yaws, config)
+    transform = icp(query, place, yaws, config)
     fitness, rmse, information = registration_quality(query, place, transform, config.fitness_distance,
                                                       config.threads)
     return Registration(place_T_query=transform, fitness=fitness, inlier_rmse=rmse, initial_yaw=float(initial_yaw),

@@ -39,7 +39,7 @@ class EncodeBatcher:
     def __init__(self, encoder: Encoder, max_batch: int, max_queued: int, wait_s: float = 0.0, threads: int = 1):
         self.encoder, self.max_batch, self.max_queued, self.wait_s = encoder, max_batch, max_queued, wait_s
         self.threads = threads
-        self.batches: list[int] = []  # the size of each batch run, for tests and benchmarks (last 1000)
+        self.batches: deque[int] = deque(maxlen=1000)  # the sizes of the last batches run, for tests
         self._queue: deque[_Pending] = deque()
         self._condition = threading.Condition()
         self._closed = False
@@ -96,4 +96,4 @@ class EncodeBatcher:
                     except Exception as error:
                         pending.error = error
                 pending.done.set()
-            self.batches = [*self.batches[-999:], len(batch)]
+            self.batches.append(len(batch))

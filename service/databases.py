@@ -3,7 +3,6 @@ encoders rebuilt from each manifest (so a new registered encoder needs no change
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import threading
@@ -13,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lidarplace.index import PlaceDatabase
-from lidarplace.index.database import SQLITE, read_manifest
+from lidarplace.index.database import SQLITE, read_manifest, sqlite_inode
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Encoder
 from lidarplace.service.batching import EncodeBatcher
@@ -50,8 +49,8 @@ def _load_pose_model(folder: Path):
 
 
 class Databases:
-    def __init__(self, root: Path, settings: Settings):
-        self.root, self.settings = root, settings
+    def __init__(self, settings: Settings):
+        self.root, self.settings = settings.databases_dir, settings
         self._mutex = threading.Lock()
         self._readers: dict[str, _Handle] = {}
         self._batchers: dict[str, EncodeBatcher] = {}
@@ -87,15 +86,9 @@ class Databases:
         finally:
             self._release(handle)
 
-    def _inode(self, name: str) -> int | None:
-        try:
-            return os.stat(self.path(name) / SQLITE).st_ino
-        except FileNotFoundError:
-            return None
-
     def _lease(self, name: str) -> _Handle:
         with self._mutex:
-            inode = self._inode(name)
+            inode = sqlite_inode(self.path(name))
             if inode is None:
                 raise NotFound(f"no database {name!r}; create it with POST /v1/databases or a build job")
             handle = self._readers.get(name)
@@ -110,8 +103,8 @@ class Databases:
     def _release(self, handle: _Handle) -> None:
         with self._mutex:
             handle.users -= 1
-            if handle.retired and handle.users == 0:
-                handle.database.close()
+            if handle.retired:
+                self._retire(handle)
 
     def _retire(self, handle: _Handle) -> None:
         """Close `handle` now if no reader holds it, else when the last one leaves (called under the mutex)."""
@@ -120,7 +113,7 @@ class Databases:
             handle.database.close()
 
     def _gone(self, name: str, handle: _Handle) -> NotFound | Conflict | None:
-        inode = self._inode(name)
+        inode = sqlite_inode(self.path(name))
         if inode is None:
             return NotFound(f"database {name!r} was deleted while the request used it")
         if inode != handle.inode:

@@ -215,8 +215,8 @@ def test_sixty_seconds_of_queries_while_databases_are_built_deleted_and_changed(
     """16 query clients for 60 s on three databases: one that build jobs write (a new build when one ends),
     one deleted and created again under the queries, one whose places are added and deleted meanwhile. No
     answer is a 5xx, and every acknowledged write is still there at the end. Connections: one reset by the
-    server was seen in one of four runs (inside the full suite; cause not found yet), so one is tolerated among
-    the thousands of requests and each is reported with the request that met it."""
+    server was seen in one of the first four runs (inside the full suite; cause not found, none in seven runs
+    since), so one is tolerated among the thousands of requests and each is reported with its request."""
     write_street(tmp_path / "var/sequences/long", 400, points=2000)
     seconds, clients = 60.0, 16
     with Server(tmp_path / "var", **SERVER_SETTINGS) as server, LidarplaceClient(server.url, api_key=KEY) as admin:

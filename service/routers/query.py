@@ -62,8 +62,7 @@ async def query(
         raise Unprocessable(f"top_n is {top_n}; at most {settings.max_top_n} (setting max_top_n)")
     where = place_filter(session, time_from, time_to, near_x, near_y, radius)
     databases = databases_of(request)
-    # the body first: an answer sent before the body is read makes the server drop the connection under a
-    # client still sending it (a reset connection instead of the 404)
+    # the body first, so that no answer (a 404 among them) leaves part of a request unread on the connection
     body = await request.body()
     with databases.reading(name) as database:
         batcher = databases.batcher(database)
