@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch import nn
 
-from lidarplace.models.sparse import SparseConv3d, SparseConvTranspose3d, SparseTensor
+from lidarplace.models.sparse import SparseConv3d, SparseConvTranspose3d, SparseTensor, unique_rows
 
 
 def mlp(*widths: int) -> nn.Sequential:
@@ -95,9 +95,12 @@ def knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def gather_neighbours(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """values (B, N, C), index (B, N, k) -> (B, N, k, C)."""
-    batch = torch.arange(len(values), device=values.device)[:, None, None]
-    return values[batch, index]
+    """values (B, N, C), index (B, N, k) -> (B, N, k, C). (`index_select` on the flattened batch: advanced
+    indexing with a batch index took 6 times as long on CPU.)"""
+    batch, count = values.shape[:2]
+    offset = torch.arange(batch, device=values.device)[:, None, None] * count
+    rows = values.reshape(batch * count, -1).index_select(0, (index + offset).reshape(-1))
+    return rows.view(*index.shape, values.shape[2])
 
 
 class PointVoxelMap:
@@ -115,7 +118,7 @@ class PointVoxelMap:
         if period is not None:
             voxels[:, 0] %= period
         batch_index = torch.arange(batch, device=device).repeat_interleave(count)[:, None]
-        self.coords, self.inverse = torch.unique(torch.cat([batch_index, voxels], 1), dim=0, return_inverse=True)
+        self.coords, self.inverse = unique_rows(torch.cat([batch_index, voxels], 1))
         self.counts = torch.zeros(len(self.coords), device=device).index_add_(
             0, self.inverse, torch.ones(len(self.inverse), device=device))
         self.shape = (batch, count)
@@ -127,7 +130,7 @@ class PointVoxelMap:
         return SparseTensor(self.coords, total / self.counts[:, None], period=self.period)
 
     def to_points(self, voxels: SparseTensor) -> torch.Tensor:
-        return voxels.feats[self.inverse].reshape(*self.shape, -1)
+        return voxels.feats.index_select(0, self.inverse).reshape(*self.shape, -1)
 
 
 def voxel_point_features(grid: torch.Tensor, embed: nn.Module, unet: nn.Module,

@@ -2,9 +2,10 @@
 
 spconv 2.3.8 cannot train on CPU (its backward needs CUDA) and its CPU gather/scatter is wrong with more
 than one torch thread (DESIGN.md), so the sparse branches use this instead. A convolution is a sum over
-kernel offsets: for each offset, the pairs (input site, output site) it links are found by binary search
-over sorted integer keys of the voxel coordinates, the input features of those pairs are multiplied by that
-offset's weight matrix and added into the outputs with `index_add`. Everything is differentiable by autograd.
+kernel offsets: the input site of every (output site, offset) pair is found at once by binary search over
+sorted integer keys of the voxel coordinates, each output gathers its inputs' features into one row (zeros
+where a site is empty) and one matrix product with all offsets' weights gives the outputs (a loop of one
+`index_add` an offset took 1.8 times as long on bspr's U-Net at batch 1). Everything is differentiable by autograd.
 
 Coordinates are int64 (N, 4) rows of (batch, x, y, z) in voxel units of the tensor's own stride. The
 convolution matches dense `conv3d` with padding (k - 1) // 2 for odd kernels (0 for even ones), evaluated at
@@ -45,6 +46,21 @@ class SparseTensor:
         return int(self.coords[:, 0].max()) + 1 if len(self.coords) else 0
 
 
+def unique_rows(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`torch.unique(coords, dim=0, return_inverse=True)` for int64 (N, D) rows, through one integer key a row
+    (the same sorted rows, several times faster on CPU)."""
+    if len(coords) == 0:
+        return coords, torch.zeros(0, dtype=torch.long, device=coords.device)
+    low = coords.min(0).values
+    extent = coords.max(0).values + 1 - low
+    keys, inverse = torch.unique(_keys(coords, low, extent), return_inverse=True)
+    rows = []
+    for size in reversed(extent.tolist()):
+        rows.append(keys % size)
+        keys = torch.div(keys, size, rounding_mode="floor")
+    return torch.stack(rows[::-1], 1) + low, inverse
+
+
 def voxelize(points: list[torch.Tensor], voxel_size: float, features: list[torch.Tensor] | None = None) -> SparseTensor:
     """Quantise a batch of clouds to voxels; each voxel's feature is the mean of its points' features
     (their coordinates relative to the voxel centre when no features are given)."""
@@ -52,7 +68,7 @@ def voxelize(points: list[torch.Tensor], voxel_size: float, features: list[torch
     for b, cloud in enumerate(points):
         grid = torch.floor(cloud[:, :3] / voxel_size).long()
         feature = features[b] if features is not None else cloud[:, :3] / voxel_size - grid - 0.5
-        unique, inverse = torch.unique(grid, dim=0, return_inverse=True)
+        unique, inverse = unique_rows(grid)
         total = torch.zeros(len(unique), feature.shape[1], dtype=feature.dtype).index_add_(0, inverse, feature)
         count = torch.zeros(len(unique), dtype=feature.dtype).index_add_(0, inverse, torch.ones_like(inverse,
                                                                                                      dtype=feature.dtype))
@@ -62,29 +78,31 @@ def voxelize(points: list[torch.Tensor], voxel_size: float, features: list[torch
 
 
 def _keys(coords: torch.Tensor, low: torch.Tensor, extent: torch.Tensor) -> torch.Tensor:
+    """One int64 key per row of (..., D) coordinates inside the box [low, low + extent), ordered as the rows."""
     shifted = coords - low
-    return ((shifted[:, 0] * extent[1] + shifted[:, 1]) * extent[2] + shifted[:, 2]) * extent[3] + shifted[:, 3]
+    keys = shifted[..., 0]
+    for axis in range(1, coords.shape[-1]):
+        keys = keys * extent[axis] + shifted[..., axis]
+    return keys
 
 
-def _lookup(sorted_keys: torch.Tensor, order: torch.Tensor, queries: torch.Tensor):
-    """Rows of the table whose key equals each query; returns (query rows found, table rows)."""
+def _table(coords: torch.Tensor, low: torch.Tensor, extent: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+    """For every query key, the row of `coords` with that key, or len(coords) where there is none."""
+    sorted_keys, order = torch.sort(_keys(coords, low, extent))
     position = torch.searchsorted(sorted_keys, queries).clamp(max=len(sorted_keys) - 1)
-    found = sorted_keys[position] == queries
-    return torch.nonzero(found).squeeze(1), order[position[found]]
+    return torch.where(sorted_keys[position] == queries, order[position], len(coords))
+
+
+def _gathered(feats: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """(N, K * C): the features of the K input rows of each output (zeros where the table says none)."""
+    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
+    return padded.index_select(0, table.reshape(-1)).reshape(len(table), -1)
 
 
 def kernel_offsets(kernel_size: int, dilation: int = 1) -> torch.Tensor:
     pad = (kernel_size - 1) // 2 if kernel_size % 2 else 0
     steps = [d - pad for d in range(kernel_size)]
     return torch.tensor(list(itertools.product(steps, repeat=3)), dtype=torch.long) * dilation
-
-
-def _apply(inputs: torch.Tensor, pairs, weight: torch.Tensor, out_count: int) -> torch.Tensor:
-    out = inputs.new_zeros(out_count, weight.shape[2])
-    for k, (in_rows, out_rows) in enumerate(pairs):
-        if len(in_rows):
-            out = out.index_add(0, out_rows, inputs[in_rows] @ weight[k])
-    return out
 
 
 class SparseConv3d(nn.Module):
@@ -106,23 +124,18 @@ class SparseConv3d(nn.Module):
         if self.stride == 1:
             out_coords = x.coords
         else:
-            out_coords = torch.unique(torch.cat([x.coords[:, :1], torch.div(spatial, self.stride,
-                                                                             rounding_mode="floor")], 1), dim=0)
-        # input site of output o under offset d: o * stride + d
+            out_coords = unique_rows(torch.cat([x.coords[:, :1], torch.div(spatial, self.stride,
+                                                                           rounding_mode="floor")], 1))[0]
+        # input site of output o under offset d: o * stride + d, for every (output, offset) pair at once
         reach = self.offsets.abs().max() + self.stride
         low = torch.cat([x.coords.min(0).values[:1], spatial.min(0).values - reach])
         extent = torch.cat([x.coords.max(0).values[:1] + 1, spatial.max(0).values + reach + 1]) - low
-        keys = _keys(x.coords, low, extent)
-        sorted_keys, order = torch.sort(keys)
-        pairs = []
-        for offset in self.offsets:
-            target = out_coords.clone()
-            target[:, 1:] = target[:, 1:] * self.stride + offset
-            if x.period is not None:
-                target[:, 1] %= x.period // x.stride
-            out_rows, in_rows = _lookup(sorted_keys, order, _keys(target, low, extent))
-            pairs.append((in_rows, out_rows))
-        feats = _apply(x.feats, pairs, self.weight, len(out_coords))
+        target = out_coords[:, None, :].repeat(1, len(self.offsets), 1)
+        target[..., 1:] = target[..., 1:] * self.stride + self.offsets
+        if x.period is not None:
+            target[..., 1] %= x.period // x.stride
+        table = _table(x.coords, low, extent, _keys(target, low, extent))
+        feats = _gathered(x.feats, table) @ self.weight.reshape(-1, self.weight.shape[2])
         if self.bias is not None:
             feats = feats + self.bias
         return SparseTensor(out_coords, feats, x.stride * self.stride, x.period)
@@ -146,16 +159,15 @@ class SparseConvTranspose3d(nn.Module):
         low = x.coords.min(0).values.clone()
         extent = x.coords.max(0).values + 1 - low
         inside = ((parent >= low) & (parent < low + extent)).all(1)
-        sorted_keys, order = torch.sort(_keys(x.coords, low, extent))
         keys = torch.full((len(parent),), -1, dtype=torch.long, device=parent.device)
         keys[inside] = _keys(parent[inside], low, extent)
+        rows = _table(x.coords, low, extent, keys)
         remainder = target_coords[:, 1:] - parent[:, 1:] * self.stride
-        pairs = []
-        for offset in self.offsets:
-            rows = torch.nonzero((remainder == offset).all(1)).squeeze(1)
-            found, in_rows = _lookup(sorted_keys, order, keys[rows])
-            pairs.append((in_rows, rows[found]))
-        feats = _apply(x.feats, pairs, self.weight, len(target_coords))
+        offset = (remainder[:, 0] * self.stride + remainder[:, 1]) * self.stride + remainder[:, 2]
+        # every coarse site through every offset's weights, then each fine site picks its parent's and offset's
+        every = torch.einsum("nc,kcd->nkd", x.feats, self.weight).reshape(-1, self.weight.shape[2])
+        every = torch.cat([every, every.new_zeros(len(self.offsets), every.shape[1])])
+        feats = every.index_select(0, rows * len(self.offsets) + offset)
         if self.bias is not None:
             feats = feats + self.bias
         return SparseTensor(target_coords, feats, x.stride // self.stride, x.period)
