@@ -3,9 +3,9 @@
 spconv 2.3.8 cannot train on CPU (its backward needs CUDA) and its CPU gather/scatter is wrong with more
 than one torch thread (DESIGN.md), so the sparse branches use this instead. A convolution is a sum over
 kernel offsets: the input site of every (output site, offset) pair is found at once by binary search over
-sorted integer keys of the voxel coordinates, each output gathers its inputs' features into one row (zeros
-where a site is empty) and one matrix product with all offsets' weights gives the outputs (a loop of one
-`index_add` an offset took 1.8 times as long on bspr's U-Net at batch 1). Everything is differentiable by autograd.
+sorted integer keys of the voxel coordinates (one search a layer instead of one an offset); then, offset by
+offset, the input features of the pairs found are multiplied by that offset's weight matrix and added into the
+outputs with `index_add`. Everything is differentiable by autograd.
 
 Coordinates are int64 (N, 4) rows of (batch, x, y, z) in voxel units of the tensor's own stride. The
 convolution matches dense `conv3d` with padding (k - 1) // 2 for odd kernels (0 for even ones), evaluated at
@@ -93,10 +93,17 @@ def _table(coords: torch.Tensor, low: torch.Tensor, extent: torch.Tensor, querie
     return torch.where(sorted_keys[position] == queries, order[position], len(coords))
 
 
-def _gathered(feats: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-    """(N, K * C): the features of the K input rows of each output (zeros where the table says none)."""
-    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
-    return padded.index_select(0, table.reshape(-1)).reshape(len(table), -1)
+def _apply(feats: torch.Tensor, out_rows: torch.Tensor, in_rows: torch.Tensor, offsets: torch.Tensor,
+           weight: torch.Tensor, out_count: int) -> torch.Tensor:
+    """Sum, over the (output row, input row, offset) triples, of the input's features times that offset's weights:
+    one matrix product and `index_add` an offset, over its triples only (most of a site's neighbours are empty)."""
+    order = torch.argsort(offsets, stable=True)
+    counts = torch.bincount(offsets, minlength=len(weight)).tolist()
+    out = feats.new_zeros(out_count, weight.shape[2])
+    for k, (outs, ins) in enumerate(zip(out_rows[order].split(counts), in_rows[order].split(counts), strict=True)):
+        if len(outs):
+            out = out.index_add(0, outs, feats.index_select(0, ins) @ weight[k])
+    return out
 
 
 def kernel_offsets(kernel_size: int, dilation: int = 1) -> torch.Tensor:
@@ -135,7 +142,8 @@ class SparseConv3d(nn.Module):
         if x.period is not None:
             target[..., 1] %= x.period // x.stride
         table = _table(x.coords, low, extent, _keys(target, low, extent))
-        feats = _gathered(x.feats, table) @ self.weight.reshape(-1, self.weight.shape[2])
+        out_rows, offsets = torch.nonzero(table < len(x.coords), as_tuple=True)
+        feats = _apply(x.feats, out_rows, table[out_rows, offsets], offsets, self.weight, len(out_coords))
         if self.bias is not None:
             feats = feats + self.bias
         return SparseTensor(out_coords, feats, x.stride * self.stride, x.period)
@@ -164,10 +172,8 @@ class SparseConvTranspose3d(nn.Module):
         rows = _table(x.coords, low, extent, keys)
         remainder = target_coords[:, 1:] - parent[:, 1:] * self.stride
         offset = (remainder[:, 0] * self.stride + remainder[:, 1]) * self.stride + remainder[:, 2]
-        # every coarse site through every offset's weights, then each fine site picks its parent's and offset's
-        every = torch.einsum("nc,kcd->nkd", x.feats, self.weight).reshape(-1, self.weight.shape[2])
-        every = torch.cat([every, every.new_zeros(len(self.offsets), every.shape[1])])
-        feats = every.index_select(0, rows * len(self.offsets) + offset)
+        found = torch.nonzero(rows < len(x.coords)).squeeze(1)
+        feats = _apply(x.feats, found, rows[found], offset[found], self.weight, len(target_coords))
         if self.bias is not None:
             feats = feats + self.bias
         return SparseTensor(target_coords, feats, x.stride // self.stride, x.period)
