@@ -37,9 +37,8 @@ from lidarplace.scans.sequence import open_sequence
 K = 10
 
 
-def encoded(session: Path, cache: Path) -> np.ndarray:
-    """(frames, dim) bspr descriptors of every frame of a sequence, cached under a key of its path and size."""
-    encoder = get_encoder("bspr")
+def encoded(encoder, session: Path, cache: Path) -> np.ndarray:
+    """(frames, dim) descriptors of every frame of a sequence, cached under a key of its path, size and encoder."""
     sequence = open_sequence(session)
     key = hashlib.sha256(f"{session.resolve()}:{len(sequence)}:{encoder.config_hash}".encode()).hexdigest()[:16]
     file = cache / f"{session.parent.name}-{session.name}-{key}.npy"
@@ -153,8 +152,9 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("var/benchmarks/index_scale"))
     args = parser.parse_args()
     faiss.omp_set_num_threads(args.threads)
-    drives = [encoded(world / "00", args.cache) for world in args.worlds]
-    queries = np.concatenate([encoded(world / "01", args.cache) for world in args.worlds])
+    encoder = get_encoder("bspr")
+    drives = [encoded(encoder, world / "00", args.cache) for world in args.worlds]
+    queries = np.concatenate([encoded(encoder, world / "01", args.cache) for world in args.worlds])
     queries = queries[np.random.default_rng(1).choice(len(queries), min(args.queries, len(queries)), replace=False)]
     base = np.concatenate(drives)
     print(f"faiss {faiss.__version__}, {args.threads} threads; {len(base)} encoded places from "

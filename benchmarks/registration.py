@@ -28,7 +28,7 @@ import numpy as np
 from lidarplace.index.place_scans import downsample
 from lidarplace.index.verify import VOXEL_SIZES, RegistrationConfig, register, scancontext_yaw, yaw_matrix
 from lidarplace.scans.io import read_scan
-from lidarplace.scans.poses import camera_to_lidar_poses, from_rows, read_kitti_poses
+from lidarplace.scans.poses import camera_to_lidar_poses, from_rows, pose_errors, read_kitti_poses
 from lidarplace.scans.preprocess import transform_points
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -61,9 +61,8 @@ def errors(estimate: np.ndarray, truth: np.ndarray | None) -> tuple[float, float
     if truth is None:
         yaw = np.degrees(np.arctan2(estimate[1, 0], estimate[0, 0]))
         return abs(yaw - 149.0), abs(np.linalg.norm(estimate[:3, 3]) - 2.3)
-    rotation = estimate[:3, :3].T @ truth[:3, :3]
-    angle = np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(angle), float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
+    position, rotation = pose_errors(estimate[None], truth[None])
+    return float(np.degrees(rotation[0])), float(position[0])
 
 
 def recovered(query: np.ndarray, place: np.ndarray, yaw: float, config: RegistrationConfig,
