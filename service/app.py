@@ -20,10 +20,12 @@ from lidarplace.service.limits import BodySizeLimit
 from lidarplace.service.metrics import Metrics, MetricsMiddleware
 from lidarplace.service.routers import databases, jobs, places, query
 from lidarplace.service.settings import Settings
+from lidarplace.service.threads import one_torch_thread_by_default
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    one_torch_thread_by_default()
     wants_demo = settings.demo and is_first_start(settings)
 
     @asynccontextmanager

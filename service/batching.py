@@ -4,13 +4,12 @@ Every query's scan goes to its encoder's queue; one thread takes whatever is que
 waiting up to `wait_s` for more once the first arrived) through one `describe_batch`. A lone query waits for
 nobody; under load the batches grow by themselves while the previous one computes. Running every forward pass
 on the same thread also keeps torch's and OpenMP's thread pools to one: each request thread that ran a model
-built and fought its own. Past `max_queued` waiting scans, a query is refused with 503 and `Retry-After`
-instead of waiting ever longer.
+built and fought its own (`lidarplace.service.threads`: only this thread runs torch on more than one thread).
+Past `max_queued` waiting scans, a query is refused with 503 and `Retry-After` instead of waiting ever longer.
 """
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections import deque
@@ -20,6 +19,7 @@ import numpy as np
 
 from lidarplace.models.encoder import Description, Encoder
 from lidarplace.service.errors import ApiError
+from lidarplace.service.threads import own_torch_threads
 
 
 class Busy(ApiError):
@@ -80,8 +80,7 @@ class EncodeBatcher:
             return [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
 
     def _run(self) -> None:
-        if "torch" in sys.modules:  # the encoder needs it: its intra-op threads, set on the thread that uses them
-            sys.modules["torch"].set_num_threads(self.threads)
+        own_torch_threads(self.threads)
         while (batch := self._next_batch()) is not None:
             try:
                 described = self.encoder.describe_batch([pending.points for pending in batch])

@@ -26,7 +26,8 @@ class Settings(BaseSettings):
                                                    "already, and more OpenMP threads per search made it 10x "
                                                    "slower on a busy 2-core machine (benchmarks/service.py).")
     encode_threads: int = Field(os.cpu_count() or 1, ge=1, description="torch threads of the one thread per "
-                                "encoder that encodes every query's scan.")
+                                "encoder that encodes every query's scan; every other thread runs torch on one, "
+                                "so that OpenMP teams hold no more threads than the CPUs.")
     encode_max_batch: int = Field(16, ge=1, description="Most query scans encoded in one forward pass.")
     encode_max_queued: int = Field(64, ge=1, description="Query scans that may wait for an encoder; past them a "
                                    "query is answered 503 with Retry-After.")

@@ -76,7 +76,7 @@ def test_a_bad_scan_fails_alone():
 
 
 def test_past_the_queue_bound_a_query_is_refused_with_retry_after():
-    batcher = EncodeBatcher(SlowEncoder(0.3), max_batch=1, max_queued=2)
+    batcher = EncodeBatcher(SlowEncoder(1.0), max_batch=1, max_queued=2)
     try:
         results, errors = describe_at_once(batcher, [street_scan(seed, 2000)[:, :3] for seed in range(6)])
     finally:

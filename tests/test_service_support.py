@@ -42,7 +42,7 @@ def free_port() -> int:
 
 
 class Server:
-    """`uvicorn` serving `create_app()` on 127.0.0.1 in a child process, with settings from the environment."""
+    """`lidarplace serve` on 127.0.0.1 in a child process, with settings from the environment."""
 
     def __init__(self, data: Path, **settings: str):
         self.data = data
@@ -60,8 +60,8 @@ class Server:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with self.log.open("ab") as log:
             self.process = subprocess.Popen(
-                [sys.executable, "-m", "uvicorn", "--factory", "lidarplace.service.app:create_app", "--host",
-                 "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+                [str(Path(sys.executable).with_name("lidarplace")), "serve", "--host", "127.0.0.1", "--port",
+                 str(self.port)],
                 env=self.env, stdout=subprocess.DEVNULL, stderr=log)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

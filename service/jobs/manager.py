@@ -19,6 +19,7 @@ from lidarplace.service.jobs.paths import confined
 from lidarplace.service.jobs.store import FINAL, JobStore
 from lidarplace.service.jobs.worker import JOBS_DB
 from lidarplace.service.settings import Settings
+from lidarplace.service.threads import child_environment
 
 POLL_SECONDS = 0.1
 
@@ -84,7 +85,8 @@ class JobManager:
                     process = subprocess.Popen(
                         [sys.executable, "-m", "lidarplace.service.jobs.worker", self.settings.model_dump_json(),
                          job["id"]],
-                        stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True)
+                        stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True,
+                        env=child_environment())
                 if not self.store.start(job["id"], process.pid):  # cancelled meanwhile
                     process.kill()
                     process.wait()

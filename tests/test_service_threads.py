@@ -1,0 +1,48 @@
+import json
+import os
+import subprocess
+import sys
+
+PROBE = """
+import json, threading, torch
+from lidarplace.service.threads import one_torch_thread_by_default, own_torch_threads
+one_torch_thread_by_default()
+counts = {}
+def work(name, own):
+    if own:
+        own_torch_threads(2)
+    torch.ones(512, 512) @ torch.ones(512, 512)  # parallel work, where torch sets a thread's count if it has not
+    counts[name] = torch.get_num_threads()
+for name, own in (("encoding", True), ("request", False)):
+    thread = threading.Thread(target=work, args=(name, own))
+    thread.start()
+    thread.join()
+work("main", False)
+print(json.dumps(counts))
+"""
+
+
+def test_only_the_encoding_thread_runs_torch_on_more_than_one_thread():
+    done = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=120, check=True)
+    assert json.loads(done.stdout.splitlines()[-1]) == {"encoding": 2, "request": 1, "main": 1}
+
+
+DEFAULT = """
+import json, os
+from lidarplace.service.threads import child_environment, one_openmp_thread_by_default
+one_openmp_thread_by_default()
+import torch
+print(json.dumps({"environment": os.environ.get("OMP_NUM_THREADS"), "torch": torch.get_num_threads(),
+                  "child": child_environment().get("OMP_NUM_THREADS")}))
+"""
+
+
+def test_the_service_sets_one_openmp_thread_before_torch_loads_and_not_for_its_workers():
+    def run(environment):
+        done = subprocess.run([sys.executable, "-c", DEFAULT], capture_output=True, text=True, timeout=120,
+                              check=True, env=environment)
+        return json.loads(done.stdout.splitlines()[-1])
+
+    bare = {key: value for key, value in os.environ.items() if key != "OMP_NUM_THREADS"}
+    assert run(bare) == {"environment": "1", "torch": 1, "child": None}
+    assert run({**bare, "OMP_NUM_THREADS": "2"}) == {"environment": "2", "torch": 2, "child": "2"}
