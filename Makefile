@@ -11,11 +11,12 @@ PORT ?= 8000
 
 venv: $(STAMP)
 
+# libusb-1.0-0 for open3d, chromium for the web page's browser tests (Playwright drives the system's Chromium)
 system-deps:
-	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { \
-		echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
+	@dpkg -s libusb-1.0-0 chromium >/dev/null 2>&1 || { \
+		echo "installing Debian packages libusb-1.0-0 and chromium"; \
 		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; }
+		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0 chromium; }
 
 $(STAMP): pyproject.toml | system-deps
 	$(PYTHON) -m venv $(VENV)

@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import TypeAdapter
 
 from lidarplace.models.encoder import DEFAULT_ENCODER
-from lidarplace.service.schemas import DatabaseInfo, Job, PlaceInfo, PlacesAdded, QueryResult
+from lidarplace.service.schemas import DatabaseInfo, Job, PlaceInfo, PlacesAdded, QueryResult, Trajectory
 
 ScanInput = str | os.PathLike | bytes | np.ndarray
 FINAL_STATES = ("succeeded", "failed", "cancelled", "interrupted")
@@ -118,6 +118,10 @@ class _Endpoints:
 
     def delete_database(self, name: str) -> None:
         return self._send(Call("DELETE", f"/v1/databases/{name}", parse=lambda response: None))
+
+    def trajectory(self, name: str) -> Trajectory:
+        """Id, session, frame, time and world x, y of every place with a pose."""
+        return self._send(Call("GET", f"/v1/databases/{name}/trajectory", parse=_model(Trajectory)))
 
     # ---- places
     def add_place(self, database: str, scan: ScanInput, session: str, frame: int, timestamp: float | None = None,

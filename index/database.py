@@ -371,6 +371,11 @@ class PlaceDatabase:
         rows = self._connection().execute("SELECT x, y FROM places WHERE x IS NOT NULL").fetchall()
         return np.asarray(rows, np.float64).reshape(-1, 2)
 
+    def trajectory(self) -> list[tuple[int, str, int, float | None, float, float]]:
+        """(id, session, frame, timestamp, x, y) of every place with a pose, by session and frame."""
+        return self._connection().execute("SELECT id, session, frame, timestamp, x, y FROM places WHERE x IS NOT "
+                                          "NULL ORDER BY session, frame").fetchall()
+
     def sessions(self) -> list[str]:
         return [row[0] for row in self._connection().execute("SELECT DISTINCT session FROM places ORDER BY 1")]
 

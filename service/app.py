@@ -1,14 +1,16 @@
 """The FastAPI application: routers per resource, settings from the environment, the error model, limits,
-metrics, jobs and the demo database."""
+metrics, jobs, the demo database and the web page (`/`, `/ui/`)."""
 
 from __future__ import annotations
 
 import platform
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import Response
+from fastapi.responses import RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 import lidarplace
@@ -21,6 +23,8 @@ from lidarplace.service.metrics import Metrics, MetricsMiddleware
 from lidarplace.service.routers import databases, jobs, places, query
 from lidarplace.service.settings import Settings
 from lidarplace.service.threads import one_torch_thread_by_default
+
+UI = Path(__file__).resolve().parent / "ui"  # the page: plain HTML, CSS and JavaScript, nothing to build
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -53,6 +57,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            allow_headers=["*"])
     app.add_middleware(BodySizeLimit, limit=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+
+    app.mount("/ui", StaticFiles(directory=UI, html=True), name="ui")
+
+    @app.get("/", include_in_schema=False)
+    def page() -> RedirectResponse:
+        return RedirectResponse("/ui/")
 
     @app.get("/health", tags=["meta"])
     def health() -> dict:

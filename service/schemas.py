@@ -45,6 +45,17 @@ class PlaceInfo(BaseModel):
     source: str | None
 
 
+class Trajectory(BaseModel):
+    """The places that have a pose, in plan view, as columns (one entry per place, by session and frame)."""
+
+    ids: list[int]
+    sessions: list[str]
+    frames: list[int]
+    timestamps: list[float | None]
+    x: list[float]
+    y: list[float]
+
+
 class PlacesAdded(BaseModel):
     ids: list[int]
     timings_ms: dict[str, float]

@@ -19,3 +19,4 @@ def test_the_wheel_holds_the_bundled_weights_and_building_it_warns_of_nothing(tm
     for folder, files in bundled.items():
         for file in files:
             assert f"lidarplace/models/weights/{folder}/{file}" in names
+    assert {f"lidarplace/service/ui/{file}" for file in ("index.html", "app.js", "style.css")} <= names

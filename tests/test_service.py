@@ -442,3 +442,25 @@ def test_a_database_deleted_or_replaced_under_a_reader(filled, real_data):
         assert filled.post("/v1/databases", json={"name": "k", "encoder": "scancontext"}).status_code == 201
         assert len(database) == 0  # a thread that read it before goes on reading the old one
         database.get(12345)  # and of a replaced one a 409
+
+
+def test_trajectory_lists_the_places_with_a_pose_by_session_and_frame(filled, real_data):
+    body = (real_data / "kitti00/000094.bin").read_bytes()
+    assert filled.post("/v1/databases/k/places", params={"session": "01", "frame": 3}, content=body).status_code == 201
+    trajectory = filled.get("/v1/databases/k/trajectory").json()  # the place without a pose is left out
+    assert trajectory == {"ids": [1, 2, 3, 4], "sessions": ["00"] * 4, "frames": [94, 95, 198, 199],
+                          "timestamps": pytest.approx([9.4, 9.5, 19.8, 19.9]), "x": [94.0, 95.0, 198.0, 199.0],
+                          "y": [0.0] * 4}
+    assert filled.post("/v1/databases", json={"name": "empty"}).status_code == 201
+    assert filled.get("/v1/databases/empty/trajectory").json() == {key: [] for key in trajectory}
+    assert_error(filled.get("/v1/databases/nope/trajectory"), 404, "not_found", "'nope'")
+
+
+def test_the_page_is_served_at_the_root_without_a_key(tmp_path):
+    create_api_key(tmp_path / "var", "tests")
+    with TestClient(create_app(Settings(data=tmp_path / "var", demo=False, read_auth=True))) as client:
+        assert client.get("/", follow_redirects=False).headers["location"] == "/ui/"
+        page = client.get("/ui/")
+        assert page.status_code == 200 and "<title>lidarplace</title>" in page.text
+        assert "javascript" in client.get("/ui/app.js").headers["content-type"]
+        assert_error(client.get("/v1/databases"), 401, "unauthenticated")  # the data behind it still needs the key

@@ -89,6 +89,7 @@ def test_client_covers_every_endpoint(tmp_path):
         one = client.add_place("c", street_scan(9), "s", 9, timestamp=9.0, pose=[[1, 0, 0, 5], [0, 1, 0, 6],
                                                                                   [0, 0, 1, 0], [0, 0, 0, 1]])
         assert client.get_place("c", one.ids[0]).pose[1][3] == 6
+        assert (client.trajectory("c").frames, client.trajectory("c").y) == ([9], [6.0])
         assert client.query("c", street_scan(9)).matches[0].frame == 9
         assert client.query("c", street_scan(9), near=(5, 6), radius=1).matches[0].frame == 9
         assert [m.frame for m in client.query("c", street_scan(9), time_range=(0.5, 2.5)).matches] in ([1, 2], [2, 1])

@@ -9,7 +9,7 @@ from lidarplace.models.encoder import available_encoders
 from lidarplace.service.auth import require_read, require_write
 from lidarplace.service.errors import NotFound
 from lidarplace.service.routers.common import databases_of, settings_of
-from lidarplace.service.schemas import DatabaseCreate, DatabaseInfo, EncoderIdentity
+from lidarplace.service.schemas import DatabaseCreate, DatabaseInfo, EncoderIdentity, Trajectory
 
 router = APIRouter(prefix="/v1", tags=["databases"])
 
@@ -49,6 +49,15 @@ def list_databases(request: Request) -> list[DatabaseInfo]:
 @router.get("/databases/{name}", dependencies=[Depends(require_read)])
 def get_database(request: Request, name: str) -> DatabaseInfo:
     return database_info(request, name)
+
+
+@router.get("/databases/{name}/trajectory", dependencies=[Depends(require_read)])
+def get_trajectory(request: Request, name: str) -> Trajectory:
+    """Where the database's places are: id, session, frame, time and world x, y of each place with a pose."""
+    with databases_of(request).reading(name) as database:
+        rows = database.trajectory()
+    columns = [list(column) for column in zip(*rows, strict=True)] or [[]] * 6
+    return Trajectory(**dict(zip(Trajectory.model_fields, columns, strict=True)))
 
 
 @router.delete("/databases/{name}", status_code=204, dependencies=[Depends(require_write)])

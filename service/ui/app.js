@@ -1,0 +1,282 @@
+// The lidarplace page: databases, the map of one, and a dropped scan's places and poses on it. Every number
+// comes from the service's own API (/v1/...), with the API key of this browser session where one is given.
+"use strict";
+
+const KEY_STORE = "lidarplace-api-key";
+const SESSION_COLOURS = ["#1f5fa8", "#b34a00", "#2a7d2a", "#8b2a8b", "#8a6d00", "#00707a", "#a8324a", "#4a4a4a"];
+const state = { database: null, trajectory: null, view: null, answer: null };
+
+const $ = (id) => document.getElementById(id);
+
+async function api(path, options = {}) {
+  const headers = { ...(options.headers || {}) };
+  const key = sessionStorage.getItem(KEY_STORE);
+  if (key) headers["X-API-Key"] = key;
+  const response = await fetch(path, { ...options, headers });
+  const body = response.headers.get("content-type")?.includes("json") ? await response.json() : null;
+  if (!response.ok) {
+    const detail = body && body.detail !== undefined ? body.detail : response.statusText;
+    throw new Error(`${response.status} ${typeof detail === "string" ? detail : JSON.stringify(detail)}`);
+  }
+  return body;
+}
+
+function say(element, text, isError = false) {
+  element.textContent = text;
+  element.classList.toggle("error", isError);
+}
+
+function megabytes(bytes) {
+  return `${(bytes / 1e6).toFixed(1)} MB`;
+}
+
+async function loadDatabases() {
+  const status = $("databases-status");
+  let databases;
+  try {
+    databases = await api("/v1/databases");
+  } catch (error) {
+    say(status, `cannot list the databases: ${error.message}`, true);
+    return;
+  }
+  const body = $("databases").querySelector("tbody");
+  body.replaceChildren();
+  for (const database of databases) {
+    const row = body.insertRow();
+    const button = document.createElement("button");
+    button.textContent = database.name;
+    button.addEventListener("click", () => chooseDatabase(database.name));
+    row.insertCell().append(button);
+    for (const text of [database.encoder.name, database.places, database.sessions.join(", "),
+                        megabytes(database.size_bytes)]) {
+      row.insertCell().textContent = text;
+    }
+    row.dataset.name = database.name;
+  }
+  say(status, databases.length ? `${databases.length} database(s); choose one to see its map`
+                               : "no databases yet: build one with a job (POST /v1/jobs)");
+  if (!state.database && databases.length) {
+    await chooseDatabase(databases.some((d) => d.name === "demo") ? "demo" : databases[0].name);
+  }
+}
+
+async function chooseDatabase(name) {
+  state.database = name;
+  state.answer = null;
+  for (const row of $("databases").querySelectorAll("tbody tr")) {
+    row.classList.toggle("chosen", row.dataset.name === name);
+  }
+  $("map-name").textContent = name;
+  try {
+    state.trajectory = await api(`/v1/databases/${encodeURIComponent(name)}/trajectory`);
+  } catch (error) {
+    state.trajectory = null;
+    say($("legend"), `cannot read the places of ${name}: ${error.message}`, true);
+    drawMap();
+    return;
+  }
+  const sessions = [...new Set(state.trajectory.sessions)];
+  const legend = $("legend");
+  legend.replaceChildren(`${state.trajectory.ids.length} places with a pose; sessions:`);
+  sessions.forEach((session, index) => {
+    const swatch = document.createElement("span");
+    swatch.className = "swatch";
+    swatch.style.background = SESSION_COLOURS[index % SESSION_COLOURS.length];
+    legend.append(swatch, session);
+  });
+  legend.classList.remove("error");
+  clearQuery();
+  drawMap();
+}
+
+function mapView(canvas) {
+  // metres to pixels: the places (and the query's poses) fitted into the canvas, the same scale on both axes
+  const xs = [...state.trajectory.x], ys = [...state.trajectory.y];
+  for (const pose of queryPoses()) { xs.push(pose.x); ys.push(pose.y); }
+  const margin = 30;
+  const [minX, maxX, minY, maxY] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const scale = Math.min((canvas.width - 2 * margin) / Math.max(maxX - minX, 1),
+                         (canvas.height - 2 * margin) / Math.max(maxY - minY, 1));
+  const offsetX = (canvas.width - scale * (maxX - minX)) / 2, offsetY = (canvas.height - scale * (maxY - minY)) / 2;
+  return { scale, toPixel: (x, y) => [offsetX + (x - minX) * scale, canvas.height - offsetY - (y - minY) * scale] };
+}
+
+function queryPoses() {
+  const estimates = state.answer?.pose_estimates || {};
+  return ["verified", "apr"].filter((kind) => estimates[kind]).map((kind) => {
+    const pose = estimates[kind].pose;
+    return { kind, x: pose[0][3], y: pose[1][3], yaw: Math.atan2(pose[1][0], pose[0][0]),
+             confidence: estimates[kind].confidence, method: estimates[kind].method };
+  });
+}
+
+function drawMap() {
+  const canvas = $("map");
+  const context = canvas.getContext("2d");
+  context.clearRect(0, 0, canvas.width, canvas.height);
+  $("tooltip").hidden = true;
+  const trajectory = state.trajectory;
+  if (!trajectory || !trajectory.ids.length) {
+    state.view = null;
+    return;
+  }
+  const view = state.view = mapView(canvas);
+  const sessions = [...new Set(trajectory.sessions)];
+  trajectory.ids.forEach((_, index) => {
+    const [px, py] = view.toPixel(trajectory.x[index], trajectory.y[index]);
+    context.fillStyle = SESSION_COLOURS[sessions.indexOf(trajectory.sessions[index]) % SESSION_COLOURS.length];
+    context.beginPath();
+    context.arc(px, py, 3, 0, 2 * Math.PI);
+    context.fill();
+  });
+  if (!state.answer) return;
+  const where = new Map(trajectory.ids.map((id, index) => [id, index]));
+  context.font = "bold 13px system-ui, sans-serif";
+  for (const match of state.answer.matches) {
+    const index = where.get(match.id);
+    if (index === undefined) continue;
+    const [px, py] = view.toPixel(trajectory.x[index], trajectory.y[index]);
+    context.strokeStyle = "#1a1a1a";
+    context.lineWidth = 2;
+    context.beginPath();
+    context.arc(px, py, 8, 0, 2 * Math.PI);
+    context.stroke();
+    context.fillStyle = "#1a1a1a";
+    context.fillText(String(match.rank), px + 10, py - 8);
+  }
+  for (const pose of queryPoses()) {
+    drawArrow(context, view, pose, pose.kind === "verified" ? "#2a7d2a" : "#b34a00");
+  }
+}
+
+function drawArrow(context, view, pose, colour) {
+  const [px, py] = view.toPixel(pose.x, pose.y);
+  const length = 22, yaw = -pose.yaw; // canvas y points down
+  const [tipX, tipY] = [px + length * Math.cos(yaw), py + length * Math.sin(yaw)];
+  context.strokeStyle = context.fillStyle = colour;
+  context.lineWidth = 3;
+  context.beginPath();
+  context.moveTo(px, py);
+  context.lineTo(tipX, tipY);
+  context.stroke();
+  context.beginPath();
+  context.moveTo(tipX, tipY);
+  for (const side of [-0.5, 0.5]) {
+    context.lineTo(tipX - 9 * Math.cos(yaw + side), tipY - 9 * Math.sin(yaw + side));
+  }
+  context.closePath();
+  context.fill();
+}
+
+function showTooltip(event) {
+  const tooltip = $("tooltip"), trajectory = state.trajectory, view = state.view;
+  if (!view) { tooltip.hidden = true; return; }
+  const canvas = $("map"), box = canvas.getBoundingClientRect();
+  const mx = (event.clientX - box.left) * canvas.width / box.width, my = (event.clientY - box.top) * canvas.height / box.height;
+  let nearest = -1, best = 36; // within 6 pixels
+  trajectory.ids.forEach((_, index) => {
+    const [px, py] = view.toPixel(trajectory.x[index], trajectory.y[index]);
+    const d = (px - mx) ** 2 + (py - my) ** 2;
+    if (d < best) { best = d; nearest = index; }
+  });
+  if (nearest < 0) { tooltip.hidden = true; return; }
+  const time = trajectory.timestamps[nearest];
+  tooltip.textContent = `place ${trajectory.ids[nearest]}: session ${trajectory.sessions[nearest]}, ` +
+    `frame ${trajectory.frames[nearest]}${time === null ? "" : `, t ${time.toFixed(2)} s`}`;
+  tooltip.style.left = `${mx + 12}px`;
+  tooltip.style.top = `${my + 12}px`;
+  tooltip.hidden = false;
+}
+
+function clearQuery() {
+  $("matches").querySelector("tbody").replaceChildren();
+  for (const id of ["query-status", "poses", "timings"]) say($(id), "");
+  const view = $("scan-view");
+  view.getContext("2d").clearRect(0, 0, view.width, view.height);
+}
+
+async function runQuery(file) {
+  if (!state.database) { say($("query-status"), "choose a database first", true); return; }
+  clearQuery();
+  say($("query-status"), `querying ${state.database} with ${file.name} ...`);
+  const bytes = await file.arrayBuffer();
+  drawScan(file.name, bytes);
+  const top = Math.max(1, Math.min(100, Number($("top-n").value) || 5));
+  try {
+    state.answer = await api(`/v1/databases/${encodeURIComponent(state.database)}/query?top_n=${top}`, {
+      method: "POST", body: bytes, headers: { "content-type": "application/octet-stream" } });
+  } catch (error) {
+    state.answer = null;
+    say($("query-status"), `the query failed: ${error.message}`, true);
+    drawMap();
+    return;
+  }
+  showAnswer(file.name);
+  drawMap();
+}
+
+function showAnswer(name) {
+  const answer = state.answer;
+  const best = queryPoses()[0];
+  const body = $("matches").querySelector("tbody");
+  const where = new Map(state.trajectory.ids.map((id, index) => [id, index]));
+  for (const match of answer.matches) {
+    const row = body.insertRow();
+    const index = where.get(match.id);
+    const metres = best && index !== undefined
+      ? Math.hypot(state.trajectory.x[index] - best.x, state.trajectory.y[index] - best.y).toFixed(1) : "-";
+    const verified = match.verification ? (match.verification.verified ? "yes" : "no") : "-";
+    for (const text of [match.rank, match.id, match.session, match.frame, match.distance.toFixed(3), metres, verified]) {
+      row.insertCell().textContent = text;
+    }
+  }
+  say($("query-status"), `${name}: ${answer.points} points, ${answer.matches.length} places`);
+  const poses = queryPoses().map((pose) => `${pose.kind === "verified" ? "verified (green)" : "map-free (orange)"} ` +
+    `x ${pose.x.toFixed(2)} m, y ${pose.y.toFixed(2)} m, yaw ${(pose.yaw * 180 / Math.PI).toFixed(1)} deg, ` +
+    `confidence ${pose.confidence.toFixed(2)} (${pose.method})`);
+  say($("poses"), poses.length ? `pose: ${poses.join("; ")}` : "no pose: nothing verified and no pose model");
+  say($("timings"), "timings: " + Object.entries(answer.timings_ms).map(([k, v]) => `${k} ${v.toFixed(1)} ms`).join(", "));
+}
+
+function drawScan(name, bytes) {
+  // KITTI .bin: float32 x, y, z, intensity; other formats are read by the service only
+  const canvas = $("scan-view"), context = canvas.getContext("2d");
+  if (!name.toLowerCase().endsWith(".bin") || bytes.byteLength % 16) return;
+  const values = new Float32Array(bytes), half = 40, scale = canvas.width / (2 * half);
+  context.fillStyle = "#1f5fa8";
+  for (let i = 0; i < values.length; i += 4) {
+    const x = values[i], y = values[i + 1];
+    if (Math.abs(x) < half && Math.abs(y) < half) {
+      context.fillRect(canvas.width / 2 + x * scale, canvas.height / 2 - y * scale, 1, 1);
+    }
+  }
+}
+
+function setUp() {
+  const keyField = $("api-key");
+  keyField.value = sessionStorage.getItem(KEY_STORE) || "";
+  keyField.addEventListener("change", () => {
+    if (keyField.value) sessionStorage.setItem(KEY_STORE, keyField.value);
+    else sessionStorage.removeItem(KEY_STORE);
+    loadDatabases();
+  });
+  $("map").addEventListener("mousemove", showTooltip);
+  $("map").addEventListener("mouseleave", () => { $("tooltip").hidden = true; });
+  $("scan-file").addEventListener("change", (event) => {
+    if (event.target.files.length) runQuery(event.target.files[0]);
+  });
+  const drop = $("drop");
+  drop.addEventListener("dragover", (event) => { event.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", (event) => {
+    event.preventDefault();
+    drop.classList.remove("over");
+    if (event.dataTransfer.files.length) runQuery(event.dataTransfer.files[0]);
+  });
+  drop.addEventListener("keydown", (event) => {
+    if (event.key === "Enter" || event.key === " ") { event.preventDefault(); $("scan-file").click(); }
+  });
+  loadDatabases();
+}
+
+setUp();

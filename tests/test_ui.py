@@ -1,0 +1,80 @@
+"""The web page in a real browser: Debian's Chromium driven by Playwright against `lidarplace serve` with its demo.
+
+Screenshots go to var/screenshots/ (two of them are in docs/ui.md)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from playwright.sync_api import expect, sync_playwright
+from test_service_support import Server
+
+ROOT = Path(__file__).resolve().parents[1]
+SCREENSHOTS = ROOT / "var" / "screenshots"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory):
+    assert CHROMIUM, "Debian's chromium is missing: `make test` installs it (make system-deps)"
+    data = tmp_path_factory.mktemp("ui") / "var"
+    with Server(data, demo="true") as server, sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        page = browser.new_page(viewport={"width": 1200, "height": 1400})
+        page.goto(server.url)
+        page.data = data
+        yield page
+        browser.close()
+
+
+def painted_pixels(page, canvas: str) -> int:
+    return page.evaluate("""(id) => {
+        const canvas = document.getElementById(id);
+        const pixels = canvas.getContext('2d').getImageData(0, 0, canvas.width, canvas.height).data;
+        let painted = 0;
+        for (let i = 3; i < pixels.length; i += 4) painted += pixels[i] > 0;
+        return painted;
+    }""", canvas)
+
+
+def test_the_page_shows_the_demo_and_its_map_with_places_on_hover(page):
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    expect(page.locator("#databases tbody tr")).to_have_count(1)
+    expect(page.locator("#databases tbody tr")).to_contain_text("bspr")
+    expect(page.locator("#map-name")).to_have_text("demo")
+    expect(page.locator("#legend")).to_contain_text("10 places with a pose")
+    assert painted_pixels(page, "map") > 100
+    x, y = page.evaluate("""() => {  // the first place's pixel, in page coordinates
+        const box = document.getElementById('map').getBoundingClientRect(), ratio = box.width / 800;
+        const [px, py] = state.view.toPixel(state.trajectory.x[0], state.trajectory.y[0]);
+        return [box.left + px * ratio, box.top + py * ratio];
+    }""")
+    page.mouse.move(x, y)
+    expect(page.locator("#tooltip")).to_contain_text("session 00, frame")
+    page.screenshot(path=SCREENSHOTS / "ui-map.png", full_page=True)
+
+
+def test_a_chosen_scan_gets_five_ranked_places_and_poses_on_the_map(page):
+    scan = page.data / "sequences" / "demo" / "01" / "velodyne" / "000005.bin"
+    with page.expect_file_chooser() as chooser:  # by keyboard: Enter on the drop zone opens the file chooser
+        page.locator("#drop").press("Enter")
+    chooser.value.set_files(scan)
+    expect(page.locator("#matches tbody tr")).to_have_count(5, timeout=60_000)
+    expect(page.locator("#query-status")).to_contain_text("000005.bin")
+    expect(page.locator("#poses")).to_contain_text("verified (green)")
+    expect(page.locator("#poses")).to_contain_text("map-free (orange)")
+    expect(page.locator("#timings")).to_contain_text("encode")
+    ranks = page.locator("#matches tbody tr td:first-child").all_inner_texts()
+    assert ranks == ["1", "2", "3", "4", "5"]
+    assert painted_pixels(page, "scan-view") > 1000
+    page.screenshot(path=SCREENSHOTS / "ui-query.png", full_page=True)
+
+
+def test_a_file_that_is_no_scan_says_why(page, tmp_path):
+    junk = tmp_path / "notes.txt"
+    junk.write_text("not a scan")
+    page.locator("#scan-file").set_input_files(junk)
+    expect(page.locator("#query-status")).to_contain_text("the query failed: 400")
+    expect(page.locator("#query-status")).to_have_class("error")
