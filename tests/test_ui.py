@@ -5,6 +5,8 @@ Screenshots go to var/screenshots/ (two of them are in docs/ui.md)."""
 from __future__ import annotations
 
 import shutil
+import subprocess
+import tarfile
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,18 @@ from test_service_support import Server
 ROOT = Path(__file__).resolve().parents[1]
 SCREENSHOTS = ROOT / "var" / "screenshots"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+AXE = "axe-core@4.10.3"  # the accessibility checker, from the npm registry, for the tests only
+AXE_SCRIPT = ROOT / "var" / "vendor" / AXE / "axe.min.js"
+
+
+def axe_script() -> Path:
+    if not AXE_SCRIPT.is_file():
+        AXE_SCRIPT.parent.mkdir(parents=True, exist_ok=True)
+        packed = subprocess.run(["npm", "pack", AXE, "--silent", "--pack-destination", str(AXE_SCRIPT.parent)],
+                                capture_output=True, text=True, timeout=300, check=True).stdout.split()[-1]
+        with tarfile.open(AXE_SCRIPT.parent / packed) as archive:
+            AXE_SCRIPT.write_bytes(archive.extractfile("package/axe.min.js").read())
+    return AXE_SCRIPT
 
 
 @pytest.fixture(scope="module")
@@ -78,3 +92,10 @@ def test_a_file_that_is_no_scan_says_why(page, tmp_path):
     page.locator("#scan-file").set_input_files(junk)
     expect(page.locator("#query-status")).to_contain_text("the query failed: 400")
     expect(page.locator("#query-status")).to_have_class("error")
+
+
+def test_the_text_passes_axe_cores_contrast_check(page):
+    page.add_script_tag(path=axe_script())
+    result = page.evaluate("axe.run(document, {runOnly: ['color-contrast']})")
+    assert result["passes"], "axe checked no text"
+    assert not result["violations"], [node["html"] for rule in result["violations"] for node in rule["nodes"]]
