@@ -4,6 +4,7 @@ Screenshots go to var/screenshots/ (two of them are in docs/ui.md)."""
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import tarfile
@@ -13,8 +14,11 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 from test_service_support import Server
 
+from lidarplace.service.auth import hash_key
+
 ROOT = Path(__file__).resolve().parents[1]
 SCREENSHOTS = ROOT / "var" / "screenshots"
+KEY = "lp_ui_test_key"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 AXE = "axe-core@4.10.3"  # the accessibility checker, from the npm registry, for the tests only
 AXE_SCRIPT = ROOT / "var" / "vendor" / AXE / "axe.min.js"
@@ -34,7 +38,7 @@ def axe_script() -> Path:
 def page(tmp_path_factory):
     assert CHROMIUM, "Debian's chromium is missing: `make test` installs it (make system-deps)"
     data = tmp_path_factory.mktemp("ui") / "var"
-    with Server(data, demo="true") as server, sync_playwright() as playwright:
+    with Server(data, demo="true", api_key_hashes=f'["{hash_key(KEY)}"]') as server, sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         page = browser.new_page(viewport={"width": 1200, "height": 1400})
         page.goto(server.url)
@@ -92,6 +96,22 @@ def test_a_file_that_is_no_scan_says_why(page, tmp_path):
     page.locator("#scan-file").set_input_files(junk)
     expect(page.locator("#query-status")).to_contain_text("the query failed: 400")
     expect(page.locator("#query-status")).to_have_class("error")
+
+
+def test_an_evaluation_submitted_with_the_key_shows_its_progress_and_report(page):
+    page.locator("#job-form button").click()  # without a key: the service's 401
+    expect(page.locator("#jobs-status")).to_contain_text("the job was refused: 401")
+    page.locator("#api-key").fill(KEY)
+    page.locator("#api-key").press("Tab")  # the change event stores it for this session
+    page.locator("#job-kind").select_option("evaluate")
+    page.locator("#job-form button").click()
+    expect(page.locator("#jobs-status")).to_contain_text("submitted")
+    expect(page.locator("#jobs tbody tr").first).to_have_attribute("data-state", "succeeded", timeout=120_000)
+    expect(page.locator("#report-summary")).to_contain_text("recall@1", timeout=30_000)
+    expect(page.locator("#report-summary")).not_to_contain_text("object")
+    expect(page.locator("#report-pr")).to_have_attribute("src", re.compile("^blob:"))
+    page.wait_for_function("document.getElementById('report-pr').naturalWidth > 100")
+    page.screenshot(path=SCREENSHOTS / "ui-jobs.png", full_page=True)
 
 
 def test_the_text_passes_axe_cores_contrast_check(page):

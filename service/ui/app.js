@@ -252,6 +252,90 @@ function drawScan(name, bytes) {
   }
 }
 
+const JOB_EXAMPLES = {
+  evaluate: { protocol: "pnv", db_sequence: "demo/00", query_sequence: "demo/01" },
+  build: { sequence: "demo/01", database: "demo-01" },
+  calibrate: { database: "demo", sequence: "demo/01" },
+  train: { encoder: "bspr", sequences: ["demo/00"], epochs: 1 },
+};
+const shownReports = new Set();
+
+async function submitJob(event) {
+  event.preventDefault();
+  let params;
+  try {
+    params = JSON.parse($("job-params").value);
+  } catch (error) {
+    say($("jobs-status"), `the parameters are not JSON: ${error.message}`, true);
+    return;
+  }
+  try {
+    const job = await api("/v1/jobs", { method: "POST", headers: { "content-type": "application/json" },
+                                        body: JSON.stringify({ kind: $("job-kind").value, params }) });
+    say($("jobs-status"), `job ${job.id} submitted`);
+  } catch (error) {
+    say($("jobs-status"), `the job was refused: ${error.message}`, true);
+    return;
+  }
+  pollJobs();
+}
+
+let polling = null;
+
+async function pollJobs() {
+  clearTimeout(polling);
+  let jobs;
+  try {
+    jobs = await api("/v1/jobs");
+  } catch (error) {
+    say($("jobs-status"), `cannot list the jobs: ${error.message}`, true);
+    return;
+  }
+  const body = $("jobs").querySelector("tbody");
+  body.replaceChildren();
+  for (const job of jobs) {
+    const row = body.insertRow();
+    row.dataset.state = job.state;
+    row.insertCell().textContent = job.id;
+    row.insertCell().textContent = job.kind;
+    row.insertCell().textContent = job.state;
+    const bar = document.createElement("progress");
+    bar.max = 1;
+    bar.value = job.progress;
+    bar.setAttribute("aria-label", `progress of job ${job.id}`);
+    row.insertCell().append(bar, ` ${Math.round(100 * job.progress)}%`);
+    row.insertCell().textContent = job.error || job.message || "";
+    if (job.kind === "evaluate" && job.state === "succeeded" && !shownReports.has(job.id)) {
+      shownReports.add(job.id);
+      showReport(job);
+    }
+  }
+  if (jobs.some((job) => job.state === "queued" || job.state === "running")) {
+    polling = setTimeout(pollJobs, 1000);
+    return true;
+  }
+  if (jobs.some((job) => job.kind === "build" && job.state === "succeeded")) loadDatabases();
+  return false;
+}
+
+async function showReport(job) {
+  $("report").hidden = false;
+  $("report-title").textContent = `evaluation ${job.id}: ${job.result.protocol}`;
+  const f1 = job.result.max_f1, recall = job.result.recall_at_1;
+  $("report-summary").textContent = [
+    f1 === null || f1 === undefined ? null : `max-F1 ${f1.toFixed(3)}`,
+    recall === null || recall === undefined ? null : `recall@1 ${(100 * recall).toFixed(1)}%`,
+    ...(job.result.warnings || []).map((warning) => `warning: ${warning.message}`),
+  ].filter(Boolean).join("; ") || job.result.summary.join("; ");
+  for (const [id, name] of [["report-pr", "pr_curve.png"], ["report-recall", "recall_at_n.png"]]) {
+    const headers = {};
+    const key = sessionStorage.getItem(KEY_STORE);
+    if (key) headers["X-API-Key"] = key;
+    const response = await fetch(`/v1/jobs/${job.id}/artifacts/${name}`, { headers });
+    if (response.ok) $(id).src = URL.createObjectURL(await response.blob());
+  }
+}
+
 function setUp() {
   const keyField = $("api-key");
   keyField.value = sessionStorage.getItem(KEY_STORE) || "";
@@ -259,6 +343,7 @@ function setUp() {
     if (keyField.value) sessionStorage.setItem(KEY_STORE, keyField.value);
     else sessionStorage.removeItem(KEY_STORE);
     loadDatabases();
+    pollJobs();
   });
   $("map").addEventListener("mousemove", showTooltip);
   $("map").addEventListener("mouseleave", () => { $("tooltip").hidden = true; });
@@ -276,7 +361,13 @@ function setUp() {
   drop.addEventListener("keydown", (event) => {
     if (event.key === "Enter" || event.key === " ") { event.preventDefault(); $("scan-file").click(); }
   });
+  const kind = $("job-kind");
+  const example = () => { $("job-params").value = JSON.stringify(JOB_EXAMPLES[kind.value], null, 1); };
+  kind.addEventListener("change", example);
+  example();
+  $("job-form").addEventListener("submit", submitJob);
   loadDatabases();
+  pollJobs();
 }
 
 setUp();
