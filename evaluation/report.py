@@ -21,7 +21,8 @@ from lidarplace.evaluation.protocols import Protocol  # noqa: E402
 from lidarplace.scans.io import write_atomic  # noqa: E402
 
 _PACKAGES = ("lidarplace", "numpy", "scipy", "faiss-cpu", "torch", "open3d-cpu", "pydantic", "matplotlib")
-QUERY_COLUMNS = ("database", "query", "query_id", "top1_id", "distance", "true_distance", "has_positive", "outcome")
+QUERY_COLUMNS = ("database", "query", "query_id", "top1_id", "distance", "true_distance", "has_positive", "outcome",
+                 "x", "y")
 
 
 def package_versions() -> dict[str, str | None]:
@@ -75,10 +76,11 @@ def _queries_csv(result: dict) -> bytes:
     for _, run in _scored_runs(result):
         queries = run["queries"]
         for row in zip(queries["query_id"], queries["top1_id"], queries["distance"], queries["true_distance"],
-                       queries["has_positive"], queries["outcome"], strict=True):
-            query_id, top1, distance, true_distance, has_positive, outcome = row
+                       queries["has_positive"], queries["outcome"], queries["x"], queries["y"], strict=True):
+            query_id, top1, distance, true_distance, has_positive, outcome, x, y = row
             writer.writerow([run.get("database", ""), run.get("query", ""), int(query_id), int(top1),
-                             f"{distance:.6f}", f"{true_distance:.3f}", int(has_positive), outcome])
+                             f"{distance:.6f}", f"{true_distance:.3f}", int(has_positive), outcome, f"{x:.3f}",
+                             f"{y:.3f}"])
     return text.getvalue().encode()
 
 

@@ -110,6 +110,8 @@ def score(query_descriptors: np.ndarray, db_descriptors: np.ndarray, query_posit
         "true_distance": true_distance[:, 0],
         "has_positive": has_positive,
         "outcome": _outcomes(distances[:, 0], true_distance[:, 0], has_positive, result["f1_threshold"], protocol),
+        "x": query_positions[query_rows, 0],
+        "y": query_positions[query_rows, 1],
     }
     return result
 

@@ -111,6 +111,8 @@ def test_an_evaluation_submitted_with_the_key_shows_its_progress_and_report(page
     expect(page.locator("#report-summary")).not_to_contain_text("object")
     expect(page.locator("#report-pr")).to_have_attribute("src", re.compile("^blob:"))
     page.wait_for_function("document.getElementById('report-pr').naturalWidth > 100")
+    expect(page.locator("#outcome-legend")).to_contain_text("TP 10")  # the demo's 10 queries, all found
+    assert painted_pixels(page, "outcomes") > 100
     page.screenshot(path=SCREENSHOTS / "ui-jobs.png", full_page=True)
 
 

@@ -259,6 +259,7 @@ const JOB_EXAMPLES = {
   train: { encoder: "bspr", sequences: ["demo/00"], epochs: 1 },
 };
 const shownReports = new Set();
+const OUTCOME_COLOURS = { TP: "#2a7d2a", FP: "#a40000", FN: "#b34a00", TN: "#4a4a4a", ignored: "#9a9a9a" };
 
 async function submitJob(event) {
   event.preventDefault();
@@ -328,11 +329,49 @@ async function showReport(job) {
     ...(job.result.warnings || []).map((warning) => `warning: ${warning.message}`),
   ].filter(Boolean).join("; ") || job.result.summary.join("; ");
   for (const [id, name] of [["report-pr", "pr_curve.png"], ["report-recall", "recall_at_n.png"]]) {
-    const headers = {};
-    const key = sessionStorage.getItem(KEY_STORE);
-    if (key) headers["X-API-Key"] = key;
-    const response = await fetch(`/v1/jobs/${job.id}/artifacts/${name}`, { headers });
+    const response = await artifact(job, name);
     if (response.ok) $(id).src = URL.createObjectURL(await response.blob());
+  }
+  const queries = await artifact(job, "queries.csv");
+  if (queries.ok) drawOutcomes(await queries.text());
+}
+
+function artifact(job, name) {
+  const headers = {};
+  const key = sessionStorage.getItem(KEY_STORE);
+  if (key) headers["X-API-Key"] = key;
+  return fetch(`/v1/jobs/${job.id}/artifacts/${name}`, { headers });
+}
+
+function drawOutcomes(text) {
+  // queries.csv: one row a query with its outcome and world x, y
+  const [header, ...lines] = text.trim().split("\n");
+  const columns = header.split(",");
+  const [outcome, x, y] = ["outcome", "x", "y"].map((name) => columns.indexOf(name));
+  const rows = lines.map((line) => line.split(",")).map((cells) => ({
+    outcome: cells[outcome], x: Number(cells[x]), y: Number(cells[y]) }));
+  const canvas = $("outcomes"), context = canvas.getContext("2d");
+  context.clearRect(0, 0, canvas.width, canvas.height);
+  if (!rows.length) return;
+  const xs = rows.map((row) => row.x), ys = rows.map((row) => row.y), margin = 20;
+  const [minX, minY] = [Math.min(...xs), Math.min(...ys)];
+  const scale = Math.min((canvas.width - 2 * margin) / Math.max(Math.max(...xs) - minX, 1),
+                         (canvas.height - 2 * margin) / Math.max(Math.max(...ys) - minY, 1));
+  const counts = {};
+  for (const row of rows) {
+    counts[row.outcome] = (counts[row.outcome] || 0) + 1;
+    context.fillStyle = OUTCOME_COLOURS[row.outcome] || "#1a1a1a";
+    context.beginPath();
+    context.arc(margin + (row.x - minX) * scale, canvas.height - margin - (row.y - minY) * scale, 4, 0, 2 * Math.PI);
+    context.fill();
+  }
+  const legend = $("outcome-legend");
+  legend.replaceChildren();
+  for (const [name, count] of Object.entries(counts)) {
+    const swatch = document.createElement("span");
+    swatch.className = "swatch";
+    swatch.style.background = OUTCOME_COLOURS[name] || "#1a1a1a";
+    legend.append(swatch, `${name} ${count}`);
   }
 }
 
