@@ -90,10 +90,14 @@ async function chooseDatabase(name) {
 }
 
 function mapView(canvas) {
-  // metres to pixels: the places (and the query's poses) fitted into the canvas, the same scale on both axes
+  // the places and the query's poses fitted into the canvas
   const xs = [...state.trajectory.x], ys = [...state.trajectory.y];
   for (const pose of queryPoses()) { xs.push(pose.x); ys.push(pose.y); }
-  const margin = 30;
+  return fitView(canvas, xs, ys);
+}
+
+function fitView(canvas, xs, ys, margin = 30) {
+  // metres to pixels, the same scale on both axes, the points centred
   const [minX, maxX, minY, maxY] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
   const scale = Math.min((canvas.width - 2 * margin) / Math.max(maxX - minX, 1),
                          (canvas.height - 2 * margin) / Math.max(maxY - minY, 1));
@@ -353,16 +357,14 @@ function drawOutcomes(text) {
   const canvas = $("outcomes"), context = canvas.getContext("2d");
   context.clearRect(0, 0, canvas.width, canvas.height);
   if (!rows.length) return;
-  const xs = rows.map((row) => row.x), ys = rows.map((row) => row.y), margin = 20;
-  const [minX, minY] = [Math.min(...xs), Math.min(...ys)];
-  const scale = Math.min((canvas.width - 2 * margin) / Math.max(Math.max(...xs) - minX, 1),
-                         (canvas.height - 2 * margin) / Math.max(Math.max(...ys) - minY, 1));
+  const view = fitView(canvas, rows.map((row) => row.x), rows.map((row) => row.y));
   const counts = {};
   for (const row of rows) {
     counts[row.outcome] = (counts[row.outcome] || 0) + 1;
+    const [px, py] = view.toPixel(row.x, row.y);
     context.fillStyle = OUTCOME_COLOURS[row.outcome] || "#1a1a1a";
     context.beginPath();
-    context.arc(margin + (row.x - minX) * scale, canvas.height - margin - (row.y - minY) * scale, 4, 0, 2 * Math.PI);
+    context.arc(px, py, 4, 0, 2 * Math.PI);
     context.fill();
   }
   const legend = $("outcome-legend");
