@@ -23,7 +23,9 @@ $(STAMP): pyproject.toml | system-deps
 	$(BIN)/pip install --quiet --upgrade pip
 	# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
+	# setuptools' notice that folders named like a package in the working directory take precedence over it
+	# (here they are the package itself) is its only output; the filter keeps the install quiet
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
 lint: $(STAMP)

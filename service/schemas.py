@@ -106,6 +106,8 @@ class QueryResult(BaseModel):
     matches: list[Match]
     pose_estimates: PoseEstimates
     timings_ms: dict[str, float] = Field(description="decode, preprocess, encode, search, verify, total.")
+    preview: list[list[float]] | None = Field(None, description="Sensor-frame (x, y) of some of the scan's points, "
+                                              "where the query asked for a preview.")
 
 
 JobKind = Literal["build", "evaluate", "calibrate", "train"]

@@ -102,6 +102,17 @@ def test_query_returns_the_scan_itself_first_with_pose_and_timings(filled, real_
     assert set(result["timings_ms"]) == {"decode", "preprocess", "encode", "search", "verify", "total"}
     assert result["points"] > 100_000 or result["points"] == pytest.approx(len(body) / 16, rel=0.01)
     assert result["pose_estimates"] == {"apr": None, "verified": None}
+    assert result["preview"] is None
+
+
+def test_a_query_can_ask_for_a_preview_of_its_points(filled, real_data):
+    body = (real_data / "kitti00/000198.bin").read_bytes()
+    points = np.fromfile(real_data / "kitti00/000198.bin", np.float32).reshape(-1, 4)
+    preview = filled.post("/v1/databases/k/query", content=npy(points[:, :3]), params={"preview": 1000}).json()
+    assert 900 <= len(preview["preview"]) <= 1000 and all(len(xy) == 2 for xy in preview["preview"])
+    assert preview["preview"][1] == pytest.approx(points[len(points) // 1000 + 1, :2], abs=0.01)  # evenly drawn
+    assert_error(filled.post("/v1/databases/k/query", content=body, params={"preview": 20_001}), 422,
+                 "invalid_request", "preview")
 
 
 def test_query_filters(filled, real_data):

@@ -4,12 +4,15 @@ Screenshots go to var/screenshots/ (two of them are in docs/ui.md)."""
 
 from __future__ import annotations
 
+import base64
+import io
 import re
 import shutil
 import subprocess
 import tarfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from playwright.sync_api import expect, sync_playwright
 from test_service_support import Server
@@ -88,6 +91,22 @@ def test_a_chosen_scan_gets_five_ranked_places_and_poses_on_the_map(page):
     assert ranks == ["1", "2", "3", "4", "5"]
     assert painted_pixels(page, "scan-view") > 1000
     page.screenshot(path=SCREENSHOTS / "ui-query.png", full_page=True)
+
+
+def test_a_scan_of_another_format_dropped_on_the_page_is_queried_and_drawn(page, tmp_path):
+    scan = page.data / "sequences" / "demo" / "01" / "velodyne" / "000006.bin"
+    buffer = io.BytesIO()
+    np.save(buffer, np.fromfile(scan, np.float32).reshape(-1, 4)[:, :3])
+    transfer = page.evaluate_handle("""(encoded) => {
+        const bytes = Uint8Array.from(atob(encoded), (c) => c.charCodeAt(0));
+        const transfer = new DataTransfer();
+        transfer.items.add(new File([bytes], '000006.npy'));
+        return transfer;
+    }""", base64.b64encode(buffer.getvalue()).decode())
+    page.dispatch_event("#drop", "drop", {"dataTransfer": transfer})
+    expect(page.locator("#query-status")).to_contain_text("000006.npy", timeout=60_000)
+    expect(page.locator("#matches tbody tr")).to_have_count(5)
+    assert painted_pixels(page, "scan-view") > 1000
 
 
 def test_a_file_that_is_no_scan_says_why(page, tmp_path):

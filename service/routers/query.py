@@ -22,6 +22,8 @@ from lidarplace.service.routers.places import SCAN_BODY
 from lidarplace.service.scans import decode_body, scan_format
 from lidarplace.service.schemas import Match, PoseEstimate, PoseEstimates, QueryResult, Verification
 
+MAX_PREVIEW = 20_000
+
 router = APIRouter(prefix="/v1/databases/{name}", tags=["query"])
 DEFAULT_VERIFY_TOP = 1  # registration takes about a second a candidate on 2 busy cores
 QUERY_BODY = {"requestBody": {"description": "One scan.", "required": True,
@@ -55,6 +57,8 @@ async def query(
     radius: float | None = Query(None, gt=0, allow_inf_nan=False, description="Prior radius (m, 2-D)."),
     verify_top: int | None = Query(None, ge=0, le=10, description="Top places registered to estimate the query's "
                                    "pose; default 1 where the database keeps place scans, else 0 (no pose)."),
+    preview: int = Query(0, ge=0, le=MAX_PREVIEW, description="Also return the sensor-frame x, y of this many of "
+                         "the scan's points, evenly drawn (for drawing it; 0: none)."),
 ) -> QueryResult:
     settings = settings_of(request)
     top_n = top_n or settings.default_top_n
@@ -71,7 +75,7 @@ async def query(
             verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
         pose_model = databases.pose_model(name, database)
         return await run_in_threadpool(_answer, name, database, batcher, body, chosen, settings, top_n, where,
-                                       min(verify_top, top_n), pose_model)
+                                       min(verify_top, top_n), pose_model, preview)
 
 
 def _verified(located) -> PoseEstimate | None:
@@ -100,7 +104,8 @@ def _verification(candidate) -> Verification | None:
                         inlier_rmse_m=registration.inlier_rmse, world_T_query=pose_list(candidate.world_T_query))
 
 
-def _answer(name, database, batcher, body, chosen, settings, top_n, where, verify_top, pose_model) -> QueryResult:
+def _answer(name, database, batcher, body, chosen, settings, top_n, where, verify_top, pose_model,
+            preview) -> QueryResult:
     faiss.omp_set_num_threads(settings.search_threads)  # OpenMP's thread count is per calling thread
     clock = [time.perf_counter()]
 
@@ -145,4 +150,6 @@ def _answer(name, database, batcher, body, chosen, settings, top_n, where, verif
               verification=_verification(checked.get(m.place.id)))
         for rank, m in enumerate(found, start=1)
     ]
-    return QueryResult(database=name, points=len(scan), matches=matches, pose_estimates=estimates, timings_ms=timings)
+    drawn = points[::max(1, -(-len(points) // preview)), :2].round(2).tolist() if preview else None
+    return QueryResult(database=name, points=len(scan), matches=matches, pose_estimates=estimates, timings_ms=timings,
+                       preview=drawn)

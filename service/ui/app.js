@@ -204,10 +204,9 @@ async function runQuery(file) {
   clearQuery();
   say($("query-status"), `querying ${state.database} with ${file.name} ...`);
   const bytes = await file.arrayBuffer();
-  drawScan(file.name, bytes);
   const top = Math.max(1, Math.min(100, Number($("top-n").value) || 5));
   try {
-    state.answer = await api(`/v1/databases/${encodeURIComponent(state.database)}/query?top_n=${top}`, {
+    state.answer = await api(`/v1/databases/${encodeURIComponent(state.database)}/query?top_n=${top}&preview=8000`, {
       method: "POST", body: bytes, headers: { "content-type": "application/octet-stream" } });
   } catch (error) {
     state.answer = null;
@@ -216,6 +215,7 @@ async function runQuery(file) {
     return;
   }
   showAnswer(file.name);
+  drawScan(state.answer.preview);
   drawMap();
 }
 
@@ -242,16 +242,13 @@ function showAnswer(name) {
   say($("timings"), "timings: " + Object.entries(answer.timings_ms).map(([k, v]) => `${k} ${v.toFixed(1)} ms`).join(", "));
 }
 
-function drawScan(name, bytes) {
-  // KITTI .bin: float32 x, y, z, intensity; other formats are read by the service only
-  const canvas = $("scan-view"), context = canvas.getContext("2d");
-  if (!name.toLowerCase().endsWith(".bin") || bytes.byteLength % 16) return;
-  const values = new Float32Array(bytes), half = 40, scale = canvas.width / (2 * half);
+function drawScan(points) {
+  // the service's preview of the scan: sensor-frame x, y of some of its points, whatever its format
+  const canvas = $("scan-view"), context = canvas.getContext("2d"), half = 40, scale = canvas.width / (2 * half);
   context.fillStyle = "#1f5fa8";
-  for (let i = 0; i < values.length; i += 4) {
-    const x = values[i], y = values[i + 1];
+  for (const [x, y] of points || []) {
     if (Math.abs(x) < half && Math.abs(y) < half) {
-      context.fillRect(canvas.width / 2 + x * scale, canvas.height / 2 - y * scale, 1, 1);
+      context.fillRect(canvas.width / 2 + x * scale, canvas.height / 2 - y * scale, 1.5, 1.5);
     }
   }
 }
