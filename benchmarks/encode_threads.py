@@ -5,7 +5,7 @@ Each case runs in a fresh process (OpenMP's thread teams live as long as the pro
 - `second thread`: the main thread builds the encoder and encodes once with `--threads` torch threads, then a
   second thread encodes (what the service did before `lidarplace.service.threads`);
 - `second thread, service policy`: the same with the service's thread policy (`lidarplace.service.threads`:
-  OMP_NUM_THREADS=1 and one torch thread by default, `--threads` on the encoding thread only).
+  its OpenMP defaults and one torch thread by default, `--threads` on the encoding thread only).
 
 Run: `.venv/bin/python benchmarks/encode_threads.py [--threads 2] [--rounds 3]` on an otherwise idle machine.
 """
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from lidarplace.service.threads import OPENMP_THREADS
+from lidarplace.service.threads import OPENMP_DEFAULTS
 
 CASES = ("main", "second thread", "second thread, service policy")
 
@@ -73,7 +73,7 @@ def main() -> None:
     medians = {case: [] for case in CASES}
     for _ in range(args.rounds):
         for case in CASES:
-            environment = {**os.environ, **({OPENMP_THREADS: "1"} if case == CASES[2] else {})}
+            environment = {**os.environ, **(OPENMP_DEFAULTS if case == CASES[2] else {})}
             done = subprocess.run([sys.executable, __file__, "--case", case, "--threads", str(args.threads),
                                    "--repeats", str(args.repeats)], capture_output=True, text=True, check=True,
                                   env=environment)

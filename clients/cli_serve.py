@@ -15,9 +15,9 @@ def serve(
     data: Path = typer.Option(None, help="Data directory (default: setting LIDARPLACE_DATA, else ./var)."),
 ) -> None:
     """Start the HTTP service (OpenAPI at /docs); on first start it builds the demo database."""
-    from lidarplace.service.threads import one_openmp_thread_by_default
+    from lidarplace.service.threads import set_openmp_defaults
 
-    one_openmp_thread_by_default()  # before torch loads (lidarplace.service.threads says why)
+    set_openmp_defaults()  # before torch loads (lidarplace.service.threads says why)
     import uvicorn
 
     from lidarplace.service.app import create_app

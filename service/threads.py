@@ -8,13 +8,15 @@ process's first thread (`benchmarks/encode_threads.py`; docs/service.md). With o
 other team exists, and the encoding thread is as fast as a main thread.
 
 Three settings make that so:
-- `OMP_NUM_THREADS=1` in the environment before torch loads (`lidarplace serve` sets it unless it is set
-  already): libgomp reads it once, and it is the count of every thread that never set its own, including
-  parallel regions that torch starts without its own setting;
+- `OMP_NUM_THREADS=1` in the environment before torch loads (`lidarplace serve` sets it, and
+  `GOMP_SPINCOUNT=1000`, unless they are set already): libgomp reads it once, and it is the count of every
+  thread that never set its own, including parallel regions that torch starts without its own setting;
 - torch's own default, `set_num_threads(1)` (`create_app`), for a process that loaded torch before;
 - on each encoding thread, libgomp's `omp_set_num_threads`, which is per thread, where torch's
   `set_num_threads` would also change the count every other thread takes at its first parallel work.
-Job workers are processes of their own and get the environment the service had before it set the default.
+Job workers are processes of their own: they get the environment the service had before it set the defaults,
+with OMP_WAIT_POLICY=PASSIVE. With both processes spinning at libgomp's default, one query took 1.4-3.7 s while
+a build job ran, against 125-150 ms with these settings (docs/service.md).
 """
 
 from __future__ import annotations
@@ -24,24 +26,29 @@ import os
 import sys
 from pathlib import Path
 
-OPENMP_THREADS = "OMP_NUM_THREADS"
-_set_here = False  # whether this process set OPENMP_THREADS itself
+# libgomp reads these once, when torch loads: one thread unless a thread asks for more, and workers that spin
+# 1000 times (not 300,000) at a barrier before they sleep, so that a build job's threads get the CPUs back
+OPENMP_DEFAULTS = {"OMP_NUM_THREADS": "1", "GOMP_SPINCOUNT": "1000"}
+_set_here: set[str] = set()  # the defaults this process set itself
 
 
-def one_openmp_thread_by_default() -> None:
-    """Before torch loads: every thread runs OpenMP on one thread unless it asks for more. Does nothing where
-    torch is loaded already (too late for libgomp) or the environment says otherwise."""
-    global _set_here
-    if "torch" not in sys.modules and OPENMP_THREADS not in os.environ:
-        os.environ[OPENMP_THREADS] = "1"
-        _set_here = True
+def set_openmp_defaults() -> None:
+    """Before torch loads: OPENMP_DEFAULTS where the environment does not say otherwise. Does nothing where
+    torch is loaded already (too late for libgomp)."""
+    if "torch" in sys.modules:
+        return
+    for name, value in OPENMP_DEFAULTS.items():
+        if name not in os.environ:
+            os.environ[name] = value
+            _set_here.add(name)
 
 
 def child_environment() -> dict[str, str]:
-    """The environment for a worker process: the service's, less the default set here."""
-    environment = dict(os.environ)
-    if _set_here:
-        environment.pop(OPENMP_THREADS, None)
+    """The environment for a job worker: the service's, less the defaults set here, and OpenMP threads that
+    sleep at once when they wait (OMP_WAIT_POLICY=PASSIVE, unless set), so that a build leaves the cores to
+    queries."""
+    environment = {name: value for name, value in os.environ.items() if name not in _set_here}
+    environment.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return environment
 
 

@@ -29,20 +29,23 @@ def test_only_the_encoding_thread_runs_torch_on_more_than_one_thread():
 
 DEFAULT = """
 import json, os
-from lidarplace.service.threads import child_environment, one_openmp_thread_by_default
-one_openmp_thread_by_default()
+from lidarplace.service.threads import child_environment, set_openmp_defaults
+set_openmp_defaults()
 import torch
-print(json.dumps({"environment": os.environ.get("OMP_NUM_THREADS"), "torch": torch.get_num_threads(),
-                  "child": child_environment().get("OMP_NUM_THREADS")}))
+names = ("OMP_NUM_THREADS", "GOMP_SPINCOUNT", "OMP_WAIT_POLICY")
+print(json.dumps({"environment": [os.environ.get(name) for name in names], "torch": torch.get_num_threads(),
+                  "child": [child_environment().get(name) for name in names]}))
 """
 
 
-def test_the_service_sets_one_openmp_thread_before_torch_loads_and_not_for_its_workers():
+def test_the_service_sets_its_openmp_defaults_before_torch_loads_and_passive_ones_for_its_workers():
     def run(environment):
         done = subprocess.run([sys.executable, "-c", DEFAULT], capture_output=True, text=True, timeout=120,
                               check=True, env=environment)
         return json.loads(done.stdout.splitlines()[-1])
 
-    bare = {key: value for key, value in os.environ.items() if key != "OMP_NUM_THREADS"}
-    assert run(bare) == {"environment": "1", "torch": 1, "child": None}
-    assert run({**bare, "OMP_NUM_THREADS": "2"}) == {"environment": "2", "torch": 2, "child": "2"}
+    bare = {key: value for key, value in os.environ.items()
+            if key not in ("OMP_NUM_THREADS", "GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
+    assert run(bare) == {"environment": ["1", "1000", None], "torch": 1, "child": [None, None, "PASSIVE"]}
+    assert run({**bare, "OMP_NUM_THREADS": "2", "OMP_WAIT_POLICY": "ACTIVE"}) == {
+        "environment": ["2", "1000", "ACTIVE"], "torch": 2, "child": ["2", None, "ACTIVE"]}
