@@ -3,9 +3,10 @@ encoding threads.
 
 libgomp gives every thread that starts parallel work a team of its own, and once the teams of a process hold
 more threads than there are CPUs it stops spinning between parallel regions and sleeps instead. So a thread
-that encodes after another thread has run torch with two threads takes 2.8 times as long as the same work on a
-process's first thread (`benchmarks/encode_threads.py`; docs/service.md). With one thread everywhere else no
-other team exists, and the encoding thread is as fast as a main thread.
+that encodes after another thread has run torch with two threads takes 2.4-2.8 times as long as the same work
+on a process's first thread (`benchmarks/encode_threads.py`, docs/service.md). With one thread everywhere else
+no other team exists: with OMP_NUM_THREADS=1 alone the encoding thread took 0.97 times a main thread's time,
+with the shorter spin below 1.27 times.
 
 Three settings make that so:
 - `OMP_NUM_THREADS=1` in the environment before torch loads (`lidarplace serve` sets it, and
@@ -15,8 +16,8 @@ Three settings make that so:
 - on each encoding thread, libgomp's `omp_set_num_threads`, which is per thread, where torch's
   `set_num_threads` would also change the count every other thread takes at its first parallel work.
 Job workers are processes of their own: they get the environment the service had before it set the defaults,
-with OMP_WAIT_POLICY=PASSIVE. With both processes spinning at libgomp's default, one query took 1.4-3.7 s while
-a build job ran, against 125-150 ms with these settings (docs/service.md).
+with OMP_WAIT_POLICY=PASSIVE. With both processes spinning at libgomp's default, one bspr client's p50 was
+1394 ms while build jobs ran, 116.6 ms with these settings (`benchmarks/service.py --build`, docs/service.md).
 """
 
 from __future__ import annotations

@@ -8,11 +8,21 @@ const state = { database: null, trajectory: null, view: null, answer: null };
 
 const $ = (id) => document.getElementById(id);
 
-async function api(path, options = {}) {
-  const headers = { ...(options.headers || {}) };
+function withKey(headers = {}) {
+  // the API key of this browser session, where one is given
   const key = sessionStorage.getItem(KEY_STORE);
-  if (key) headers["X-API-Key"] = key;
-  const response = await fetch(path, { ...options, headers });
+  return key ? { ...headers, "X-API-Key": key } : { ...headers };
+}
+
+function swatch(colour) {
+  const element = document.createElement("span");
+  element.className = "swatch";
+  element.style.background = colour;
+  return element;
+}
+
+async function api(path, options = {}) {
+  const response = await fetch(path, { ...options, headers: withKey(options.headers) });
   const body = response.headers.get("content-type")?.includes("json") ? await response.json() : null;
   if (!response.ok) {
     const detail = body && body.detail !== undefined ? body.detail : response.statusText;
@@ -79,10 +89,7 @@ async function chooseDatabase(name) {
   const legend = $("legend");
   legend.replaceChildren(`${state.trajectory.ids.length} places with a pose; sessions:`);
   sessions.forEach((session, index) => {
-    const swatch = document.createElement("span");
-    swatch.className = "swatch";
-    swatch.style.background = SESSION_COLOURS[index % SESSION_COLOURS.length];
-    legend.append(swatch, session);
+    legend.append(swatch(SESSION_COLOURS[index % SESSION_COLOURS.length]), session);
   });
   legend.classList.remove("error");
   clearQuery();
@@ -338,10 +345,7 @@ async function showReport(job) {
 }
 
 function artifact(job, name) {
-  const headers = {};
-  const key = sessionStorage.getItem(KEY_STORE);
-  if (key) headers["X-API-Key"] = key;
-  return fetch(`/v1/jobs/${job.id}/artifacts/${name}`, { headers });
+  return fetch(`/v1/jobs/${job.id}/artifacts/${name}`, { headers: withKey() });
 }
 
 function drawOutcomes(text) {
@@ -367,10 +371,7 @@ function drawOutcomes(text) {
   const legend = $("outcome-legend");
   legend.replaceChildren();
   for (const [name, count] of Object.entries(counts)) {
-    const swatch = document.createElement("span");
-    swatch.className = "swatch";
-    swatch.style.background = OUTCOME_COLOURS[name] || "#1a1a1a";
-    legend.append(swatch, `${name} ${count}`);
+    legend.append(swatch(OUTCOME_COLOURS[name] || "#1a1a1a"), `${name} ${count}`);
   }
 }
 
