@@ -183,6 +183,8 @@ def train_pose(
                                             "pose); scene-coordinates always trains on moved views."),
     rft: float = typer.Option(0.0, help="apr only: RFT, share of each trajectory left out, as one random run, per "
                                         "epoch (PELoc: 0.05)."),
+    kp_cl: float = typer.Option(0.0, min=0.0, help="scene-coordinates only: weight of PELoc's key-point contrastive "
+                                                   "loss on the cell features (the paper: 2; 0: off)."),
     max_minutes: float = typer.Option(0.0, help="Stop after the epoch that ends past this many minutes (0: none)."),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda."),
     cache: Path = typer.Option(None, help="Folder of prepared frames (default DATA/cache/scr or DATA/cache/apr)."),
@@ -222,8 +224,8 @@ def train_pose(
                 regressor, model = _train_apr(sequences, out, validation, preset, fields, budget, augment, rft,
                                               cache, progress, config)
             else:
-                regressor, model = _train_scene_coordinates(sequences, out, validation, fields, budget, cache,
-                                                            progress, config)
+                regressor, model = _train_scene_coordinates(sequences, out, validation, fields, budget, kp_cl,
+                                                            cache, progress, config)
         finally:
             for bar in bars.values():
                 bar.close()
@@ -251,15 +253,17 @@ def _train_apr(sequences, out, validation, preset, fields, budget, augment, rft,
     return train_pose_model(sequences, out, training, validation, cache, progress), model
 
 
-def _train_scene_coordinates(sequences, out, validation, fields, budget, cache, progress, config):
-    from lidarplace.models.scene_coordinates import ScrConfig
+def _train_scene_coordinates(sequences, out, validation, fields, budget, kp_cl, cache, progress, config):
+    from lidarplace.models.scene_coordinates import KP_CL_DIM, ScrConfig
     from lidarplace.training.scene_coordinates import ScrTrainingConfig, train_scene_coordinates
 
+    if kp_cl:
+        fields = {"contrastive_dim": KP_CL_DIM, **fields}
     try:
         model = ScrConfig.from_dict(fields)
     except TypeError as error:
         raise UsageError(f"{config}: {error}; expected fields of ScrConfig") from None
-    training = ScrTrainingConfig(**budget, model=model)
+    training = ScrTrainingConfig(**budget, contrastive_weight=kp_cl, model=model)
     return train_scene_coordinates(sequences, out, training, validation, cache, progress), model
 
 

@@ -41,6 +41,9 @@ from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
 
 
+INNER_M = 6.0
+
+
 @dataclass(frozen=True)
 class ScrConfig:
     sensor: str = "hdl64"
@@ -48,6 +51,8 @@ class ScrConfig:
     ring_m: float = 2.0  # 24 rings of 2 m: 48 m around the sensor
     sectors: int = 96
     z_range: tuple = (-4.0, 12.0)  # metres in the sensor frame; points outside are left out
+    inner_m: float | None = None  # points nearer than this in the plane are left out; None: INNER_M for a
+    # spinning sensor (its own rings of ground returns), 0 for others
     width: int = 48
     dilations: tuple = (1, 1, 2, 4, 8, 1)
     hidden: int = 256
@@ -60,11 +65,16 @@ class ScrConfig:
     inlier_m: float = 1.5
     hypotheses: int = 512
     candidates: int = 3  # world points per cell offered to RANSAC: the likeliest classes'
+    contrastive_dim: int = 0  # > 0: a projection of the cell features for KP-CL (training only)
 
     def __post_init__(self):
-        get_sensor(self.sensor)
+        profile = get_sensor(self.sensor)
+        if self.inner_m is None:
+            object.__setattr__(self, "inner_m", INNER_M if profile.pattern == "spinning" else 0.0)
         if self.rings <= 0 or self.sectors <= 0 or not self.ring_m > 0 or not self.class_m > 0:
             raise AprError("rings, sectors, ring_m and class_m must be positive")
+        if self.inner_m < 0:
+            raise AprError(f"inner_m must be at least 0, got {self.inner_m}")
         if self.place_encoder and self.place_dim <= 0:
             raise AprError("a place encoder needs place_dim > 0")
 
@@ -77,9 +87,13 @@ class ScrConfig:
 
 
 def grid_cells(points: np.ndarray, config: ScrConfig) -> np.ndarray:
-    """The polar cell (ring * sectors + sector) of every point, -1 outside the grid or the height range."""
+    """The polar cell (ring * sectors + sector) of every point, -1 outside the grid, the height range or
+    within `inner_m` of the sensor."""
     cells = polar_cells(points, config.rings, config.sectors, config.rings * config.ring_m)
-    return np.where((points[:, 2] > config.z_range[0]) & (points[:, 2] < config.z_range[1]), cells, -1)
+    inside = (points[:, 2] > config.z_range[0]) & (points[:, 2] < config.z_range[1])
+    if config.inner_m:
+        inside &= np.hypot(points[:, 0], points[:, 1]) >= config.inner_m
+    return np.where(inside, cells, -1)
 
 
 def polar_input(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> np.ndarray:
@@ -173,17 +187,50 @@ class SceneCoordinateNet(nn.Module):
                                   nn.Linear(config.hidden, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU())
         self.classify = nn.Linear(config.hidden, config.classes)
         self.offset = nn.Linear(config.hidden, 3)
+        dim = config.contrastive_dim
+        self.project = nn.Sequential(nn.Linear(width, dim), nn.ReLU(), nn.Linear(dim, dim)) if dim else None
 
-    def forward(self, image: torch.Tensor, place: torch.Tensor | None, cells: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Class logits (B, K, classes) and offsets (B, K, 3) of the cells (B, K) of each polar image."""
+    def cell_features(self, image: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """(B, K, width): the CNN's features of the cells (B, K) of each polar image (PELoc's key points)."""
         features = (self.cnn(image) + self.ring).flatten(2)
-        features = torch.gather(features, 2, cells[:, None, :].expand(-1, features.shape[1], -1)).transpose(1, 2)
+        return torch.gather(features, 2, cells[:, None, :].expand(-1, features.shape[1], -1)).transpose(1, 2)
+
+    def heads(self, features: torch.Tensor, place: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Class logits (B, K, classes) and offsets (B, K, 3) of cell features (B, K, width)."""
         if self.place is not None:
             token = self.place(place)[:, None, :].expand(-1, features.shape[1], -1)
             features = torch.cat([features, token], dim=2)
         hidden = self.head(features)
         return self.classify(hidden), self.offset(hidden)
+
+    def forward(self, image: torch.Tensor, place: torch.Tensor | None, cells: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Class logits (B, K, classes) and offsets (B, K, 3) of the cells (B, K) of each polar image."""
+        return self.heads(self.cell_features(image, cells), place)
+
+
+KP_CL_NOISE = 0.1  # PELoc eq. 5: the norm of the noise added to each feature vector
+KP_CL_DIM = 128  # PELoc: the projected features have 128 dimensions
+
+
+def key_point_contrastive_loss(net: SceneCoordinateNet, features: torch.Tensor, cells: torch.Tensor,
+                               temperature: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """PELoc's KP-CL (paper 003, eqs. 5-6) over the cells of each scan: two views of the features (B, K, C) with
+    noise of norm 0.1 along their signs, projected and normalised; a cell's own first view is its positive, the
+    other cells' first and second views its negatives (the same cell drawn twice is neither; a cell without
+    negatives adds nothing)."""
+    def noisy():
+        noise = torch.rand(features.shape, generator=generator).to(features.device)
+        return features + torch.sign(features) * noise / noise.norm(dim=-1, keepdim=True) * KP_CL_NOISE
+
+    z, z1, z2 = (F.normalize(net.project(x), dim=-1) for x in (features, noisy(), noisy()))
+    positive = (z * z1).sum(dim=-1) / temperature
+    same = cells[:, :, None] == cells[:, None, :]
+    negatives = torch.cat([(z @ z1.transpose(1, 2) / temperature).masked_fill(same, -torch.inf),
+                           (z @ z2.transpose(1, 2) / temperature).masked_fill(same, -torch.inf)], dim=2)
+    spread = torch.logsumexp(negatives, dim=2)
+    counted = torch.isfinite(spread)
+    return (spread - positive)[counted].sum() / counted.sum().clamp(min=1)
 
 
 OFFSET_HEIGHT_M = 10.0  # the height is regressed in units of 10 m

@@ -12,6 +12,7 @@ from lidarplace.models.scene_coordinates import (
     ScrConfig,
     WorldCells,
     grid_cells,
+    key_point_contrastive_loss,
     polar_input,
     solve_pose,
 )
@@ -145,3 +146,47 @@ def test_bad_scans_and_configs_are_refused(tmp_path):
         ScrTrainingConfig(views=0).check()
     with pytest.raises(AprError, match="classes"):
         SceneCoordinateNet(TINY)
+
+
+def test_points_within_the_inner_radius_get_no_cell():
+    config = ScrConfig(**{**TINY.as_dict(), "inner_m": 5.0})
+    points = np.array([[3.0, 3.0, 0.0], [0.0, -4.9, 0.0], [5.1, 0.0, 0.0], [0.0, 8.0, 1.0]], np.float32)
+    cells = grid_cells(points, config)
+    assert list(cells[:2]) == [-1, -1] and np.all(cells[2:] >= 0)
+    assert np.all(grid_cells(points, ScrConfig(**{**TINY.as_dict(), "inner_m": 0.0})) >= 0)
+    assert ScrConfig().inner_m == 6.0 and ScrConfig(sensor="livox-avia").inner_m == 0.0  # rings of ground returns
+    # are a spinning sensor's
+    with pytest.raises(AprError, match="inner_m"):
+        ScrConfig(inner_m=-1.0)
+
+
+def test_key_point_contrastive_loss_rewards_cells_that_stay_apart():
+    config = ScrConfig(**{**TINY.as_dict(), "classes": 5, "contrastive_dim": 16})
+    net = SceneCoordinateNet(config)
+    generator = torch.Generator().manual_seed(0)
+    cells = torch.arange(32)[None]
+    alike = torch.ones(1, 32, config.width)
+    apart = torch.randn(1, 32, config.width, generator=generator).abs() * 3
+    loss_alike = key_point_contrastive_loss(net, alike, cells, 0.15, generator)
+    assert key_point_contrastive_loss(net, apart, cells, 0.15, generator) < loss_alike
+    assert abs(loss_alike.item() - np.log(2 * 31)) < 0.05  # every negative as close as the positive
+    one_cell = torch.zeros(1, 32, dtype=torch.long)
+    assert key_point_contrastive_loss(net, apart, one_cell, 0.15, generator).item() == 0.0
+    with pytest.raises(AprError, match="KP-CL"):
+        ScrTrainingConfig(contrastive_weight=2.0).check()
+
+
+def test_train_pose_command_trains_with_kp_cl(tmp_path):
+    from typer.testing import CliRunner
+
+    from lidarplace.clients.cli import app
+
+    _map(tmp_path / "map", 4)
+    (tmp_path / "tiny.json").write_text(json.dumps(TINY_SCR))
+    result = CliRunner().invoke(app, [
+        "train-pose", "--sequences", str(tmp_path / "map"), "--epochs", "1", "--batch-size", "2", "--kp-cl", "2",
+        "--config", str(tmp_path / "tiny.json"), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "scr")])
+    assert result.exit_code == 0, result.output
+    meta = json.loads((tmp_path / "scr" / META).read_text())
+    assert meta["training"]["options"]["contrastive_weight"] == 2.0 and meta["config"]["contrastive_dim"] == 128
+    assert np.isfinite(meta["training"]["history"][0]["loss"])

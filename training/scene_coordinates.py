@@ -46,6 +46,7 @@ from lidarplace.models.scene_coordinates import (
     cell_centroids,
     grid_cells,
     inlier_features,
+    key_point_contrastive_loss,
     offset_targets,
     polar_input,
 )
@@ -72,6 +73,8 @@ class ScrTrainingConfig:
     dropout: float = 0.3  # each view drops a uniform share in [0, dropout] of its points
     cells_per_scan: int = 256
     offset_weight: float = 5.0
+    contrastive_weight: float = 0.0  # PELoc's KP-CL (eq. 8 weighs it 2); needs model.contrastive_dim > 0
+    contrastive_temperature: float = 0.15
     max_minutes: float = 0.0  # stop after the first epoch that ends past this wall time (0: no limit)
     device: str = "cpu"
     model: ScrConfig = ScrConfig()
@@ -84,6 +87,8 @@ class ScrTrainingConfig:
             raise AprError("views and cells_per_scan must be positive, translation at least 0, dropout in [0, 1)")
         if self.max_minutes < 0:
             raise AprError("max_minutes must be at least 0")
+        if self.contrastive_weight < 0 or (self.contrastive_weight > 0) != (self.model.contrastive_dim > 0):
+            raise AprError("KP-CL needs both contrastive_weight > 0 and model.contrastive_dim > 0 (or neither)")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise AprError(f"device {self.device!r}: this torch build sees no CUDA device; use --device cpu")
 
@@ -141,6 +146,7 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
     views = config.views if augmented else 1
     settings = {"version": CACHE_VERSION, "path": str(path.resolve()), "frames": sequence.frames,
                 "rings": model.rings, "ring_m": model.ring_m, "sectors": model.sectors, "z_range": list(model.z_range),
+                "inner_m": model.inner_m,
                 "place_encoder": model.place_encoder and place_encoder(model.place_encoder).config_hash,
                 "augmented": augmented and {"views": views, "translation": config.translation,
                                             "dropout": config.dropout, "seed": config.seed}}
@@ -243,15 +249,19 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
         epoch_started, losses, order = time.perf_counter(), [], rng.permutation(len(views.images))
         for step in range(steps_per_epoch):
             chosen = order[step * config.batch_size:(step + 1) * config.batch_size]
-            cells = torch.multinomial(weights[chosen], config.cells_per_scan, replacement=True,
-                                      generator=torch.Generator().manual_seed(int(rng.integers(2**31))))
+            generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
+            cells = torch.multinomial(weights[chosen], config.cells_per_scan, replacement=True, generator=generator)
             rows = torch.arange(len(chosen))[:, None]
             target = torch.as_tensor(labels[chosen])[rows, cells]
             image = torch.as_tensor(views.images[chosen].astype(np.float32), device=config.device)
             place = None if views.places is None else torch.as_tensor(views.places[chosen], device=config.device)
-            logits, predicted = net(image, place, cells.to(config.device))
+            features = net.cell_features(image, cells.to(config.device))
+            logits, predicted = net.heads(features, place)
             target, valid = target.to(config.device), (target >= 0).to(config.device)
             loss = F.cross_entropy(logits.transpose(1, 2), target, ignore_index=-1)
+            if config.contrastive_weight:
+                loss = loss + config.contrastive_weight * key_point_contrastive_loss(
+                    net, features, cells.to(config.device), config.contrastive_temperature, generator)
             if valid.any():
                 wanted = torch.as_tensor(offsets[chosen], device=config.device)[rows, cells]
                 loss = loss + config.offset_weight * (predicted - wanted).abs().sum(dim=-1)[valid].mean()
@@ -313,7 +323,8 @@ def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegresso
         if meta.get("format") != FORMAT:
             raise AprError(f"{folder}: scene-coordinate checkpoint format {meta.get('format')!r}; expected "
                            f"{FORMAT!r} (retrain it with `lidarplace train-pose --method scene-coordinates`)")
-        net = SceneCoordinateNet(ScrConfig.from_dict(meta["config"]))
+        # a checkpoint from before `inner_m` existed used every point
+        net = SceneCoordinateNet(ScrConfig.from_dict({"inner_m": 0.0, **meta["config"]}))
         net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
         cells = meta["classes"]
         classes = WorldCells(tuple(cells["origin"]), cells["size"], cells["columns"], tuple(cells["keys"]))
