@@ -7,7 +7,8 @@ RANSAC over two-cell hypotheses of (x, y, yaw) and least-squares rigid fits (Kab
 the map is needed at query time: the map is in the weights.
 
 - Input: per polar cell (`rings` rings of `ring_m` metres x `sectors` sectors), log(1 + points / 16) and the
-  highest, lowest and mean z of its points, divided by 4 m.
+  highest, lowest and mean z of its points, divided by 4 m; points within `inner_m` of the sensor are left out
+  (a spinning sensor's own rings of ground returns, which a training view moved sideways carries off-centre).
 - Cell features: a CNN whose 3x3 convolutions wrap around the azimuth (dilations widening the context), plus a
   learnt embedding of the ring. A yaw of whole sectors rolls the features with the scan, so a cell's features,
   and so its predicted world position, do not depend on the heading: a road driven the other way needs no
@@ -21,7 +22,8 @@ the map is needed at query time: the map is in the weights.
   scene-coordinate classification, as HSCNet does for images: classes let an ambiguous cell keep two answers
   apart instead of averaging them).
 - Loss (PELoc eq. 7 on the regressed part): cross-entropy of the world cell plus `offset_weight` times the L1
-  of the offset (in cells) and height (in 10 m).
+  of the offset (in cells) and height (in 10 m); optionally PELoc's KP-CL on the cell features
+  (`key_point_contrastive_loss`, through the `contrastive_dim` projection).
 """
 
 from __future__ import annotations
@@ -39,7 +41,6 @@ from lidarplace.models.apr_config import AprError
 from lidarplace.scans.projections import polar_cells
 from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
-
 
 INNER_M = 6.0
 
