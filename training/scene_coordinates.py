@@ -255,13 +255,14 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
             target = torch.as_tensor(labels[chosen])[rows, cells]
             image = torch.as_tensor(views.images[chosen].astype(np.float32), device=config.device)
             place = None if views.places is None else torch.as_tensor(views.places[chosen], device=config.device)
-            features = net.cell_features(image, cells.to(config.device))
+            trained = cells.to(config.device)
+            features = net.cell_features(image, trained)
             logits, predicted = net.heads(features, place)
             target, valid = target.to(config.device), (target >= 0).to(config.device)
             loss = F.cross_entropy(logits.transpose(1, 2), target, ignore_index=-1)
             if config.contrastive_weight:
                 loss = loss + config.contrastive_weight * key_point_contrastive_loss(
-                    net, features, cells.to(config.device), config.contrastive_temperature, generator)
+                    net, features, trained, config.contrastive_temperature, generator)
             if valid.any():
                 wanted = torch.as_tensor(offsets[chosen], device=config.device)[rows, cells]
                 loss = loss + config.offset_weight * (predicted - wanted).abs().sum(dim=-1)[valid].mean()

@@ -56,7 +56,7 @@ def get_trajectory(request: Request, name: str) -> Trajectory:
     """Where the database's places are: id, session, frame, time and world x, y of each place with a pose."""
     with databases_of(request).reading(name) as database:
         rows = database.trajectory()
-    columns = [list(column) for column in zip(*rows, strict=True)] or [[]] * 6
+    columns = [list(column) for column in zip(*rows, strict=True)] or [[] for _ in Trajectory.model_fields]
     return Trajectory(**dict(zip(Trajectory.model_fields, columns, strict=True)))
 
 

@@ -36,6 +36,24 @@ function say(element, text, isError = false) {
   element.classList.toggle("error", isError);
 }
 
+function dot(context, px, py, radius, colour) {
+  context.fillStyle = colour;
+  context.beginPath();
+  context.arc(px, py, radius, 0, 2 * Math.PI);
+  context.fill();
+}
+
+function sessionColours() {
+  // session -> colour for the chosen database, in the order the trajectory first lists the sessions
+  const sessions = [...new Set(state.trajectory.sessions)];
+  return new Map(sessions.map((session, index) => [session, SESSION_COLOURS[index % SESSION_COLOURS.length]]));
+}
+
+function placeIndex() {
+  // place id -> its row in the trajectory's columns
+  return new Map(state.trajectory.ids.map((id, index) => [id, index]));
+}
+
 function megabytes(bytes) {
   return `${(bytes / 1e6).toFixed(1)} MB`;
 }
@@ -85,12 +103,9 @@ async function chooseDatabase(name) {
     drawMap();
     return;
   }
-  const sessions = [...new Set(state.trajectory.sessions)];
   const legend = $("legend");
   legend.replaceChildren(`${state.trajectory.ids.length} places with a pose; sessions:`);
-  sessions.forEach((session, index) => {
-    legend.append(swatch(SESSION_COLOURS[index % SESSION_COLOURS.length]), session);
-  });
+  for (const [session, colour] of sessionColours()) legend.append(swatch(colour), session);
   legend.classList.remove("error");
   clearQuery();
   drawMap();
@@ -132,16 +147,13 @@ function drawMap() {
     return;
   }
   const view = state.view = mapView(canvas);
-  const sessions = [...new Set(trajectory.sessions)];
+  const colours = sessionColours();
   trajectory.ids.forEach((_, index) => {
     const [px, py] = view.toPixel(trajectory.x[index], trajectory.y[index]);
-    context.fillStyle = SESSION_COLOURS[sessions.indexOf(trajectory.sessions[index]) % SESSION_COLOURS.length];
-    context.beginPath();
-    context.arc(px, py, 3, 0, 2 * Math.PI);
-    context.fill();
+    dot(context, px, py, 3, colours.get(trajectory.sessions[index]));
   });
   if (!state.answer) return;
-  const where = new Map(trajectory.ids.map((id, index) => [id, index]));
+  const where = placeIndex();
   context.font = "bold 13px system-ui, sans-serif";
   for (const match of state.answer.matches) {
     const index = where.get(match.id);
@@ -230,7 +242,7 @@ function showAnswer(name) {
   const answer = state.answer;
   const best = queryPoses()[0];
   const body = $("matches").querySelector("tbody");
-  const where = new Map(state.trajectory.ids.map((id, index) => [id, index]));
+  const where = placeIndex();
   for (const match of answer.matches) {
     const row = body.insertRow();
     const index = where.get(match.id);
@@ -363,10 +375,7 @@ function drawOutcomes(text) {
   for (const row of rows) {
     counts[row.outcome] = (counts[row.outcome] || 0) + 1;
     const [px, py] = view.toPixel(row.x, row.y);
-    context.fillStyle = OUTCOME_COLOURS[row.outcome] || "#1a1a1a";
-    context.beginPath();
-    context.arc(px, py, 4, 0, 2 * Math.PI);
-    context.fill();
+    dot(context, px, py, 4, OUTCOME_COLOURS[row.outcome] || "#1a1a1a");
   }
   const legend = $("outcome-legend");
   legend.replaceChildren();
