@@ -13,6 +13,10 @@ the map is needed at query time: the map is in the weights.
   learnt embedding of the ring. A yaw of whole sectors rolls the features with the scan, so a cell's features,
   and so its predicted world position, do not depend on the heading: a road driven the other way needs no
   training of its own.
+- `grid="cartesian"` (an option) replaces the polar cells by squares of `cell_m` over +-`rings * ring_m`, with
+  zero padding and no ring embedding: a wall looks the same from 4 m and from 12 m, so what the training drive
+  saw of the street's far side carries over to a scan taken in the other lane; the heading is then learnt from
+  the views' random yaws.
 - Place token: the scan's descriptor from the frozen bundled place encoder (`bspr`, rotation-invariant), through
   a small MLP, joined to every cell's features. It says roughly where the scan is, so the cells only have to say
   where in that place they are; trained from scratch without it the network stayed at tens of metres
@@ -51,6 +55,8 @@ class ScrConfig:
     rings: int = 24
     ring_m: float = 2.0  # 24 rings of 2 m: 48 m around the sensor
     sectors: int = 96
+    grid: str = "polar"  # or "cartesian": square cells of cell_m over +-rings * ring_m (no rings, no sectors)
+    cell_m: float = 1.25
     z_range: tuple = (-4.0, 12.0)  # metres in the sensor frame; points outside are left out
     inner_m: float | None = None  # points nearer than this in the plane are left out; None: INNER_M for a
     # spinning sensor (its own rings of ground returns), 0 for others
@@ -74,10 +80,20 @@ class ScrConfig:
             object.__setattr__(self, "inner_m", INNER_M if profile.pattern == "spinning" else 0.0)
         if self.rings <= 0 or self.sectors <= 0 or not self.ring_m > 0 or not self.class_m > 0:
             raise AprError("rings, sectors, ring_m and class_m must be positive")
+        if self.grid not in ("polar", "cartesian") or not self.cell_m > 0:
+            raise AprError(f"grid must be 'polar' or 'cartesian' and cell_m positive, got {self.grid!r}, {self.cell_m}")
         if self.inner_m < 0:
             raise AprError(f"inner_m must be at least 0, got {self.inner_m}")
         if self.place_encoder and self.place_dim <= 0:
             raise AprError("a place encoder needs place_dim > 0")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, columns) of the grid: (rings, sectors), or the square of cells for a cartesian grid."""
+        if self.grid == "polar":
+            return self.rings, self.sectors
+        side = int(np.ceil(2 * self.rings * self.ring_m / self.cell_m))
+        return side, side
 
     def as_dict(self) -> dict:
         return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
@@ -88,18 +104,24 @@ class ScrConfig:
 
 
 def grid_cells(points: np.ndarray, config: ScrConfig) -> np.ndarray:
-    """The polar cell (ring * sectors + sector) of every point, -1 outside the grid, the height range or
-    within `inner_m` of the sensor."""
-    cells = polar_cells(points, config.rings, config.sectors, config.rings * config.ring_m)
+    """The cell (row * columns + column) of every point, -1 outside the grid, the height range or within
+    `inner_m` of the sensor."""
+    reach = config.rings * config.ring_m
+    if config.grid == "polar":
+        cells = polar_cells(points, config.rings, config.sectors, reach)
+    else:
+        side = config.shape[0]
+        index = np.floor((points[:, :2].astype(np.float64) + reach) / config.cell_m).astype(np.int64)
+        cells = np.where(((index >= 0) & (index < side)).all(axis=1), index[:, 0] * side + index[:, 1], -1)
     inside = (points[:, 2] > config.z_range[0]) & (points[:, 2] < config.z_range[1])
     if config.inner_m:
         inside &= np.hypot(points[:, 0], points[:, 1]) >= config.inner_m
     return np.where(inside, cells, -1)
 
 
-def polar_input(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> np.ndarray:
-    """(4, rings, sectors) float32: log(1 + count / 16), highest, lowest and mean z / 4 m (0 where empty)."""
-    size = config.rings * config.sectors
+def grid_input(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> np.ndarray:
+    """(4, rows, columns) float32: log(1 + count / 16), highest, lowest and mean z / 4 m (0 where empty)."""
+    size = int(np.prod(config.shape))
     inside = cells >= 0
     cell, z = cells[inside], points[inside, 2].astype(np.float64)
     count = np.bincount(cell, minlength=size)
@@ -111,12 +133,12 @@ def polar_input(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> np.
     mean = np.bincount(cell, weights=z, minlength=size) / np.maximum(count, 1)
     image = np.stack([np.log1p(count / 16.0), np.where(occupied, highest, 0.0) / 4.0,
                       np.where(occupied, lowest, 0.0) / 4.0, np.where(occupied, mean, 0.0) / 4.0])
-    return image.reshape(4, config.rings, config.sectors).astype(np.float32)
+    return image.reshape(4, *config.shape).astype(np.float32)
 
 
 def cell_centroids(points: np.ndarray, cells: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.ndarray]:
     """(cells, 3) mean of the points of every cell and (cells,) their counts."""
-    size = config.rings * config.sectors
+    size = int(np.prod(config.shape))
     inside = cells >= 0
     cell = cells[inside]
     count = np.bincount(cell, minlength=size)
@@ -156,18 +178,19 @@ class WorldCells:
         return np.where(valid, position, -1)
 
 
-class CircularConv(nn.Module):
-    """3x3 convolution over (ring, sector) features: circular padding along sectors, zeros along rings."""
+class GridConv(nn.Module):
+    """3x3 convolution over (ring, sector) features: circular padding along sectors, zeros along rings (zeros
+    along both axes of a cartesian grid)."""
 
-    def __init__(self, in_channels: int, out_channels: int, dilation: int = 1):
+    def __init__(self, in_channels: int, out_channels: int, dilation: int = 1, circular: bool = True):
         super().__init__()
-        self.dilation = dilation
+        self.dilation, self.circular = dilation, circular
         self.conv = nn.Conv2d(in_channels, out_channels, 3, dilation=dilation, bias=False)
         self.norm = nn.BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d = self.dilation
-        x = F.pad(F.pad(x, (d, d, 0, 0), mode="circular"), (0, 0, d, d))
+        x = F.pad(F.pad(x, (d, d, 0, 0), mode="circular"), (0, 0, d, d)) if self.circular else F.pad(x, (d,) * 4)
         return F.relu(self.norm(self.conv(x)))
 
 
@@ -178,9 +201,11 @@ class SceneCoordinateNet(nn.Module):
             raise AprError("a scene-coordinate network needs its map's classes (config.classes > 0)")
         self.config = config
         width = config.width
-        self.cnn = nn.Sequential(*(CircularConv(4 if i == 0 else width, width, d)
+        polar = config.grid == "polar"
+        self.cnn = nn.Sequential(*(GridConv(4 if i == 0 else width, width, d, polar)
                                    for i, d in enumerate(config.dilations)))
-        self.ring = nn.Parameter(torch.zeros(1, width, config.rings, 1))
+        self.ring = nn.Parameter(torch.zeros(1, width, config.rings, 1)) if polar else None  # a cartesian grid
+        # keeps its convolutions' translation invariance
         place = config.place_width if config.place_encoder else 0
         self.place = nn.Sequential(nn.Linear(config.place_dim, 256), nn.ReLU(), nn.Linear(256, place)) \
             if place else None
@@ -192,8 +217,9 @@ class SceneCoordinateNet(nn.Module):
         self.project = nn.Sequential(nn.Linear(width, dim), nn.ReLU(), nn.Linear(dim, dim)) if dim else None
 
     def cell_features(self, image: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """(B, K, width): the CNN's features of the cells (B, K) of each polar image (PELoc's key points)."""
-        features = (self.cnn(image) + self.ring).flatten(2)
+        """(B, K, width): the CNN's features of the cells (B, K) of each grid image (PELoc's key points)."""
+        features = self.cnn(image)
+        features = (features if self.ring is None else features + self.ring).flatten(2)
         return torch.gather(features, 2, cells[:, None, :].expand(-1, features.shape[1], -1)).transpose(1, 2)
 
     def heads(self, features: torch.Tensor, place: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,7 +232,7 @@ class SceneCoordinateNet(nn.Module):
 
     def forward(self, image: torch.Tensor, place: torch.Tensor | None, cells: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Class logits (B, K, classes) and offsets (B, K, 3) of the cells (B, K) of each polar image."""
+        """Class logits (B, K, classes) and offsets (B, K, 3) of the cells (B, K) of each grid image."""
         return self.heads(self.cell_features(image, cells), place)
 
 
@@ -332,7 +358,7 @@ class SceneCoordinateRegressor:
 
     def correspondences(self, images: np.ndarray, places: np.ndarray | None, centroids: np.ndarray,
                         counts: np.ndarray, seed: int = 0) -> SceneCoordinatePrediction:
-        """Poses from prepared inputs: (B, 4, R, S) polar images, (B, place_dim) descriptors, (B, R*S, 3) cell
+        """Poses from prepared inputs: (B, 4, R, S) grid images, (B, place_dim) descriptors, (B, R*S, 3) cell
         centroids and (B, R*S) counts."""
         rng = np.random.default_rng(seed)
         device = next(self.net.parameters()).device
@@ -388,8 +414,8 @@ def inlier_features(prediction: SceneCoordinatePrediction) -> np.ndarray:
 
 
 def prepare_scan(points: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A sensor-frame scan's polar image, cell centroids and cell counts."""
+    """A sensor-frame scan's grid image, cell centroids and cell counts."""
     points = np.asarray(points, np.float32)[:, :3]
     cells = grid_cells(points, config)
     centroids, counts = cell_centroids(points, cells, config)
-    return polar_input(points, cells, config), centroids.astype(np.float32), counts
+    return grid_input(points, cells, config), centroids.astype(np.float32), counts

@@ -12,8 +12,8 @@ from lidarplace.models.scene_coordinates import (
     ScrConfig,
     WorldCells,
     grid_cells,
+    grid_input,
     key_point_contrastive_loss,
-    polar_input,
     solve_pose,
 )
 from lidarplace.scans.preprocess import transform_points
@@ -44,8 +44,8 @@ def test_a_yaw_of_whole_sectors_rolls_the_polar_image_and_the_networks_cells_wit
     config = ScrConfig(**{**TINY.as_dict(), "classes": 5})
     points = _cloud(0, 4000)[:, :3]
     turned = _yaw(points, 3 * 2 * np.pi / config.sectors)
-    image = polar_input(points, grid_cells(points, config), config)
-    rolled = polar_input(turned, grid_cells(turned, config), config)
+    image = grid_input(points, grid_cells(points, config), config)
+    rolled = grid_input(turned, grid_cells(turned, config), config)
     changed = np.abs(np.roll(image, 3, axis=2) - rolled).max(axis=0) > 1e-4
     assert changed.mean() < 0.02  # a few points at sector edges move to the next sector
     net = SceneCoordinateNet(config).eval()
@@ -56,6 +56,28 @@ def test_a_yaw_of_whole_sectors_rolls_the_polar_image_and_the_networks_cells_wit
     moved = logits.reshape(config.rings, config.sectors, -1).roll(3, dims=1).reshape(1, -1, config.classes)
     assert torch.allclose(moved, logits_rolled, atol=1e-4)
     assert offsets.shape == (1, config.rings * config.sectors, 3)
+
+
+def test_a_shift_of_whole_cells_moves_the_cartesian_image_and_the_networks_cells_with_it():
+    config = ScrConfig(**{**TINY.as_dict(), "grid": "cartesian", "cell_m": 2.0, "inner_m": 0.0, "classes": 5})
+    side = config.shape[0]
+    assert config.shape == (side, side) and side == 2 * config.rings * config.ring_m / config.cell_m
+    points = _cloud(0, 4000)[:, :3]
+    shifted = points + np.float32([3 * config.cell_m, 0.0, 0.0])
+    image = grid_input(points, grid_cells(points, config), config)
+    moved = grid_input(shifted, grid_cells(shifted, config), config)
+    assert np.allclose(image[:, :-3], moved[:, 3:], atol=1e-5)  # rows are x: three rows on
+    net = SceneCoordinateNet(config).eval()
+    assert net.ring is None
+    cells = torch.arange(side * side)[None]
+    with torch.no_grad():
+        logits = net(torch.from_numpy(image)[None], None, cells)[0].reshape(side, side, -1)
+        logits_moved = net(torch.from_numpy(moved)[None], None, cells)[0].reshape(side, side, -1)
+    reach = sum(config.dilations)  # the receptive field's half-width: farther from the border, zeros are not seen
+    inner = slice(reach, side - reach)
+    assert torch.allclose(logits[reach:side - reach - 3, inner], logits_moved[reach + 3:side - reach, inner], atol=1e-4)
+    assert not torch.allclose(logits[reach:side - reach - 3, inner], logits_moved[reach:side - reach - 3, inner],
+                              atol=1e-4)
 
 
 def test_world_cells_label_the_squares_training_points_fell_into():
@@ -92,6 +114,11 @@ def test_moved_views_keep_their_points_where_they_are_in_the_world(tmp_path):
         world = transform_points(views.centroids[view][occupied], views.poses[view])[:, :3]
         assert np.allclose(world, views.world[view][occupied], atol=1e-3)
     assert not np.allclose(views.poses[0], poses[0])
+    motions = [np.linalg.inv(poses[frame]) @ pose for frame, pose in zip(views.frames, views.poses, strict=True)]
+    tilts = [np.degrees(np.arccos(np.clip(motion[2, 2], -1, 1))) for motion in motions]
+    assert 0 < max(tilts) <= np.hypot(config.tilt_deg, config.tilt_deg) + 1e-6  # roll and pitch up to tilt_deg
+    assert all(abs(motion[2, 3]) <= config.lift and np.abs(motion[:2, 3]).max() <= config.translation
+               for motion in motions)
     again = prepare_views(tmp_path / "map", config, True, tmp_path / "cache")
     assert np.array_equal(again.images, views.images) and len(list((tmp_path / "cache").glob("*.npz"))) == 1
     driven = prepare_views(tmp_path / "map", config, False, tmp_path / "cache")
@@ -142,6 +169,8 @@ def test_bad_scans_and_configs_are_refused(tmp_path):
     assert not model.calibrated  # no validation session: the confidence is the inlier share
     with pytest.raises(AprError, match="positive"):
         ScrConfig(rings=0)
+    with pytest.raises(AprError, match="grid must be"):
+        ScrConfig(grid="hexagonal")
     with pytest.raises(AprError, match="views"):
         ScrTrainingConfig(views=0).check()
     with pytest.raises(AprError, match="classes"):

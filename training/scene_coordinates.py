@@ -2,10 +2,12 @@
 
 Preparation (`prepare_views`, cached in `cache_dir` under a key of the sequence and the preparation settings):
 every frame of a training sequence is seen from `views` virtual sensors, each moved from the driven one by a
-random yaw (any heading), a translation of up to `translation` metres in the plane and a random dropout of up to
-`dropout` of the points (PELoc's SSDA; the lateral part stands in for its LTI). A moved sensor sees T^-1 p, while
+random yaw (any heading), a translation of up to `translation` metres in the plane and `lift` in height, a roll
+and pitch of up to `tilt_deg` and a random dropout of up to `dropout` of the points (PELoc's SSDA; the lateral
+part stands in for its LTI; the tilt, because a mounting or a braking vehicle a degree off turns every cell's
+heights). A moved sensor sees T^-1 p, while
 the world coordinates of every point stay what they were, so the targets are exact. Each view is reduced once to
-its polar image, its cells' world and sensor-frame centroids and counts, and its place descriptor (the frozen
+its grid image, its cells' world and sensor-frame centroids and counts, and its place descriptor (the frozen
 place encoder run on the moved cloud); validation frames are prepared as driven. The place encoder dominates
 preparation (one descriptor a view).
 
@@ -35,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
+from scipy.spatial.transform import Rotation
 
 from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.apr_config import AprError
@@ -45,10 +48,10 @@ from lidarplace.models.scene_coordinates import (
     WorldCells,
     cell_centroids,
     grid_cells,
+    grid_input,
     inlier_features,
     key_point_contrastive_loss,
     offset_targets,
-    polar_input,
 )
 from lidarplace.scans.io import write_atomic
 from lidarplace.scans.poses import pose_errors
@@ -70,6 +73,8 @@ class ScrTrainingConfig:
     seed: int = 0
     views: int = 8  # virtual sensors per training frame
     translation: float = 4.0  # metres, uniform in +-value on x and y
+    lift: float = 0.1  # metres, uniform in +-value on z
+    tilt_deg: float = 2.0  # roll and pitch, uniform in +-value
     dropout: float = 0.3  # each view drops a uniform share in [0, dropout] of its points
     cells_per_scan: int = 256
     offset_weight: float = 5.0
@@ -83,8 +88,10 @@ class ScrTrainingConfig:
         if self.epochs < 1 or self.batch_size < 2 or not self.learning_rate > 0 or self.weight_decay < 0:
             raise AprError("epochs must be positive, the batch at least 2, the learning rate positive and the "
                            "weight decay at least 0")
-        if self.views < 1 or self.cells_per_scan < 1 or self.translation < 0 or not 0 <= self.dropout < 1:
-            raise AprError("views and cells_per_scan must be positive, translation at least 0, dropout in [0, 1)")
+        if self.views < 1 or self.cells_per_scan < 1 or min(self.translation, self.lift, self.tilt_deg) < 0 \
+                or not 0 <= self.dropout < 1:
+            raise AprError("views and cells_per_scan must be positive, translation, lift and tilt_deg at least 0, "
+                           "dropout in [0, 1)")
         if self.max_minutes < 0:
             raise AprError("max_minutes must be at least 0")
         if self.contrastive_weight < 0 or (self.contrastive_weight > 0) != (self.model.contrastive_dim > 0):
@@ -124,12 +131,14 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("LIDARPLACE_DATA", "var")) / "cache" / "scr"
 
 
-def _yaw_and_shift(rng: np.random.Generator, config: ScrTrainingConfig) -> np.ndarray:
-    """A random sensor motion T (4x4, a yaw and a planar shift): the moved sensor's pose is pose @ T."""
-    yaw = rng.uniform(-np.pi, np.pi)
+def _sensor_motion(rng: np.random.Generator, config: ScrTrainingConfig) -> np.ndarray:
+    """A random sensor motion T (4x4: any yaw, a small roll and pitch, a shift): the moved sensor's pose is
+    pose @ T."""
+    roll, pitch = np.radians(rng.uniform(-config.tilt_deg, config.tilt_deg, size=2))
     transform = np.eye(4)
-    transform[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    transform[:3, :3] = Rotation.from_euler("ZYX", [rng.uniform(-np.pi, np.pi), pitch, roll]).as_matrix()
     transform[:2, 3] = rng.uniform(-config.translation, config.translation, size=2)
+    transform[2, 3] = rng.uniform(-config.lift, config.lift)
     return transform
 
 
@@ -146,9 +155,10 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
     views = config.views if augmented else 1
     settings = {"version": CACHE_VERSION, "path": str(path.resolve()), "frames": sequence.frames,
                 "rings": model.rings, "ring_m": model.ring_m, "sectors": model.sectors, "z_range": list(model.z_range),
-                "inner_m": model.inner_m,
+                "inner_m": model.inner_m, "grid": model.grid, "cell_m": model.cell_m,
                 "place_encoder": model.place_encoder and place_encoder(model.place_encoder).config_hash,
                 "augmented": augmented and {"views": views, "translation": config.translation,
+                                            "lift": config.lift, "tilt_deg": config.tilt_deg,
                                             "dropout": config.dropout, "seed": config.seed}}
     digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
     digest.update(np.ascontiguousarray(sequence.poses, np.float64).tobytes())
@@ -163,14 +173,14 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
         world = cloud @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
         moved_clouds = []
         for _ in range(views):
-            transform = _yaw_and_shift(rng, config) if augmented else np.eye(4)
+            transform = _sensor_motion(rng, config) if augmented else np.eye(4)
             kept = rng.random(len(cloud)) >= rng.uniform(0.0, config.dropout) if augmented else slice(None)
             inverse = np.linalg.inv(transform).astype(np.float32)
             moved = cloud[kept] @ inverse[:3, :3].T + inverse[:3, 3]
             cells = grid_cells(moved, model)
             centroids, counts = cell_centroids(moved, cells, model)
             moved_clouds.append(moved)
-            parts["images"].append(polar_input(moved, cells, model).astype(np.float16))
+            parts["images"].append(grid_input(moved, cells, model).astype(np.float16))
             parts["world"].append(cell_centroids(world[kept], cells, model)[0].astype(np.float32))
             parts["centroids"].append(centroids.astype(np.float32))
             parts["counts"].append(np.minimum(counts, 65535).astype(np.uint16))
