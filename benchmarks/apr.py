@@ -17,7 +17,7 @@ each registered against its top 3 places (voxels 0.4, 0.2, 0.1 m, 8 yaw hypothes
 registration, verified or not).
 
     .venv/bin/python benchmarks/apr.py --worlds var/apr/urban-9101 var/apr/campus-9102 --out var/apr/bench \\
-        --minutes 25 [--method apr --epochs 150] [--hku] [--threads 2]
+        --minutes 25 [--method apr --epochs 150] [--scr-config '{"grid": "cartesian"}'] [--hku] [--threads 2]
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
         config = TrainingConfig(**budget, model=preset(args.preset, sensor=sensor))
         regressor = train_pose_model(maps, out, config, validation, args.cache)
     else:
-        config = ScrTrainingConfig(**budget, model=ScrConfig(sensor=sensor))
+        config = ScrTrainingConfig(**budget, model=ScrConfig(sensor=sensor, **args.scr_config))
         regressor = train_scene_coordinates(maps, out, config, validation, args.cache)
     return regressor, sensor, time.perf_counter() - started
 
@@ -199,6 +199,8 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=None, help="prepared frames (default DATA/cache/apr)")
     parser.add_argument("--method", choices=("scene-coordinates", "apr"), default="scene-coordinates")
     parser.add_argument("--preset", default="cpu", help="apr only")
+    parser.add_argument("--scr-config", type=json.loads, default={},
+                        help="scene-coordinates only: ScrConfig fields to change, as JSON")
     parser.add_argument("--epochs", type=int, default=None, help="default: the method's")
     parser.add_argument("--minutes", type=float, default=60.0, help="training wall-time budget per map")
     parser.add_argument("--hku", action="store_true")
