@@ -5,10 +5,10 @@ every frame of a training sequence is seen from `views` virtual sensors, each mo
 random yaw (any heading), a translation of up to `translation` metres in the plane and `lift` in height, a roll
 and pitch of up to `tilt_deg` and a random dropout of up to `dropout` of the points (PELoc's SSDA; the lateral
 part stands in for its LTI; the tilt, because a mounting or a braking vehicle a degree off turns every cell's
-heights). A moved sensor sees T^-1 p, while
-the world coordinates of every point stay what they were, so the targets are exact. Each view is reduced once to
-its grid image, its cells' world and sensor-frame centroids and counts, and its place descriptor (the frozen
-place encoder run on the moved cloud); validation frames are prepared as driven. The place encoder dominates
+heights). A moved sensor sees T^-1 p, while the world coordinates of every point stay what they were, so the
+targets are exact. Each view is reduced once to its grid image, its cells' world and sensor-frame centroids and
+counts, and its place descriptor (the frozen place encoder run on the moved cloud); validation frames are
+prepared as driven. The place encoder dominates
 preparation (one descriptor a view).
 
 Each epoch is one pass over the cached views in random order at a learning rate that falls along a cosine over
