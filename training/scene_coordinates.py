@@ -8,8 +8,7 @@ part stands in for its LTI; the tilt, because a mounting or a braking vehicle a 
 heights). A moved sensor sees T^-1 p, while the world coordinates of every point stay what they were, so the
 targets are exact. Each view is reduced once to its grid image, its cells' world and sensor-frame centroids and
 counts, and its place descriptor (the frozen place encoder run on the moved cloud); validation frames are
-prepared as driven. The place encoder dominates
-preparation (one descriptor a view).
+prepared as driven. The place encoder dominates preparation (one descriptor a view).
 
 Each epoch is one pass over the cached views in random order at a learning rate that falls along a cosine over
 the epochs; each step trains on `cells_per_scan` occupied cells of every scan in the batch. After each epoch the
