@@ -192,6 +192,21 @@ def hku_rows(args) -> list[dict]:
     return rows
 
 
+def scr_overrides(text: str) -> dict:
+    """`--scr-config`: a JSON object of ScrConfig fields, checked before anything is trained."""
+    try:
+        values = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise argparse.ArgumentTypeError(f"not JSON ({error}): {text!r}") from None
+    if not isinstance(values, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of ScrConfig fields, got {text!r}")
+    unknown = set(values) - set(ScrConfig.__dataclass_fields__)
+    if unknown:
+        raise argparse.ArgumentTypeError(f"no ScrConfig field {', '.join(sorted(unknown))}; "
+                                         f"fields: {', '.join(ScrConfig.__dataclass_fields__)}")
+    return values
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worlds", type=Path, nargs="*", default=[], help="`lidarplace simulate` outputs, 3 sessions")
@@ -199,13 +214,15 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=None, help="prepared frames (default DATA/cache/apr)")
     parser.add_argument("--method", choices=("scene-coordinates", "apr"), default="scene-coordinates")
     parser.add_argument("--preset", default="cpu", help="apr only")
-    parser.add_argument("--scr-config", type=json.loads, default={},
+    parser.add_argument("--scr-config", type=scr_overrides, default={},
                         help="scene-coordinates only: ScrConfig fields to change, as JSON")
     parser.add_argument("--epochs", type=int, default=None, help="default: the method's")
     parser.add_argument("--minutes", type=float, default=60.0, help="training wall-time budget per map")
     parser.add_argument("--hku", action="store_true")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
+    if args.scr_config and args.method != "scene-coordinates":
+        parser.error("--scr-config sets scene-coordinate options; --method apr takes --preset")
     torch.set_num_threads(args.threads)
     rows = [world_row(world, args) for world in args.worlds]
     if args.hku:
