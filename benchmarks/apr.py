@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lidarplace.models.apr_config import preset
+from lidarplace.models.apr_config import AprError, preset
 from lidarplace.models.scene_coordinates import ScrConfig
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sensor_inference import infer_sensor
@@ -127,7 +127,7 @@ def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
         config = TrainingConfig(**budget, model=preset(args.preset, sensor=sensor))
         regressor = train_pose_model(maps, out, config, validation, args.cache)
     else:
-        config = ScrTrainingConfig(**budget, model=ScrConfig(sensor=sensor, **args.scr_config))
+        config = ScrTrainingConfig(**budget, model=ScrConfig.from_dict({**args.scr_config, "sensor": sensor}))
         regressor = train_scene_coordinates(maps, out, config, validation, args.cache)
     return regressor, sensor, time.perf_counter() - started
 
@@ -193,17 +193,18 @@ def hku_rows(args) -> list[dict]:
 
 
 def scr_overrides(text: str) -> dict:
-    """`--scr-config`: a JSON object of ScrConfig fields, checked before anything is trained."""
+    """`--scr-config`: a JSON object of ScrConfig fields, checked (by building the config) before anything is
+    trained."""
     try:
         values = json.loads(text)
     except json.JSONDecodeError as error:
         raise argparse.ArgumentTypeError(f"not JSON ({error}): {text!r}") from None
     if not isinstance(values, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object of ScrConfig fields, got {text!r}")
-    unknown = set(values) - set(ScrConfig.__dataclass_fields__)
-    if unknown:
-        raise argparse.ArgumentTypeError(f"no ScrConfig field {', '.join(sorted(unknown))}; "
-                                         f"fields: {', '.join(ScrConfig.__dataclass_fields__)}")
+    try:
+        ScrConfig.from_dict(values)
+    except (TypeError, AprError) as error:
+        raise argparse.ArgumentTypeError(f"{error}; expected fields of ScrConfig") from None
     return values
 
 

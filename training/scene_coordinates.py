@@ -36,7 +36,6 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
-from scipy.spatial.transform import Rotation
 
 from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.apr_config import AprError
@@ -55,12 +54,12 @@ from lidarplace.models.scene_coordinates import (
 from lidarplace.scans.io import write_atomic
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import open_sequence
-from lidarplace.training.apr import error_summary, plot_validation, score_errors
+from lidarplace.training.apr import Augmentation, augmentation_transform, error_summary, plot_validation, score_errors
 from lidarplace.training.pose_state import cosine_schedule, logistic_confidence, resume, save_state
 
 WEIGHTS, META, STATE, PLOT = "model.safetensors", "scr.json", "train_state.pt", "validation.png"
 FORMAT = "lidarplace-scr/1"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: views drawn by training.apr.augmentation_transform
 
 
 @dataclass(frozen=True)
@@ -130,17 +129,6 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("LIDARPLACE_DATA", "var")) / "cache" / "scr"
 
 
-def _sensor_motion(rng: np.random.Generator, config: ScrTrainingConfig) -> np.ndarray:
-    """A random sensor motion T (4x4: any yaw, a small roll and pitch, a shift): the moved sensor's pose is
-    pose @ T."""
-    roll, pitch = np.radians(rng.uniform(-config.tilt_deg, config.tilt_deg, size=2))
-    transform = np.eye(4)
-    transform[:3, :3] = Rotation.from_euler("ZYX", [rng.uniform(-np.pi, np.pi), pitch, roll]).as_matrix()
-    transform[:2, 3] = rng.uniform(-config.translation, config.translation, size=2)
-    transform[2, 3] = rng.uniform(-config.lift, config.lift)
-    return transform
-
-
 def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented: bool,
                   cache_dir: str | os.PathLike | None = None,
                   progress: Callable[[int, int], None] | None = None) -> PreparedScans:
@@ -152,6 +140,9 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
         raise AprError(f"{path}: has no poses; pose-model training and validation need one pose per frame")
     model = config.model
     views = config.views if augmented else 1
+    tilt = np.radians(config.tilt_deg)  # any yaw, a small roll and pitch, a shift in the plane and in height
+    motion = Augmentation(translation=(config.translation, config.translation, config.lift),
+                          rotation=(tilt, tilt, np.pi), reversal=0.0)
     settings = {"version": CACHE_VERSION, "path": str(path.resolve()), "frames": sequence.frames,
                 "rings": model.rings, "ring_m": model.ring_m, "sectors": model.sectors, "z_range": list(model.z_range),
                 "inner_m": model.inner_m, "grid": model.grid, "cell_m": model.cell_m,
@@ -172,7 +163,7 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
         world = cloud @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
         moved_clouds = []
         for _ in range(views):
-            transform = _sensor_motion(rng, config) if augmented else np.eye(4)
+            transform = augmentation_transform(rng, motion) if augmented else np.eye(4)
             kept = rng.random(len(cloud)) >= rng.uniform(0.0, config.dropout) if augmented else slice(None)
             inverse = np.linalg.inv(transform).astype(np.float32)
             moved = cloud[kept] @ inverse[:3, :3].T + inverse[:3, 3]
