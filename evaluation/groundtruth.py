@@ -164,15 +164,16 @@ def degeneracy_warnings(query_positions, db_positions, is_query, database_size, 
 
 
 def within_sequence_truth(poses: np.ndarray, times: np.ndarray, protocol: Protocol) -> GroundTruth:
-    """Loop-closure ground truth: frame q is a query when a frame at least `time_exclusion` older exists,
-    and a revisit when one of those frames lies within `positive_radius`."""
+    """Loop-closure ground truth: frame q is a query when a frame at least `time_exclusion` older exists and it
+    comes at least `queries_from` after the first frame, and a revisit when one of those older frames lies
+    within `positive_radius`."""
     if protocol.kind != "within-sequence":
         raise GroundTruthError(f"protocol {protocol.name!r} is {protocol.kind}; expected a within-sequence one")
     positions = positions_of(poses, protocol.position_dims)
     times = check_times(times, len(positions))
     database_size = np.searchsorted(times, times - protocol.time_exclusion, side="right").astype(np.int64)
     positives = _positive_sets(positions, positions, database_size, protocol)
-    is_query = database_size > 0
+    is_query = (database_size > 0) & (times - times[0] >= protocol.queries_from)
     return GroundTruth(is_query, database_size, positives,
                        degeneracy_warnings(positions, positions, is_query, database_size, positives, protocol))
 
@@ -195,6 +196,8 @@ def groundtruth_filename(protocol: Protocol) -> str:
     """Named by its parameters, as LoGG3D-Net names its tuples: is_revisit_D-3_T-30.npz, positives_D-25_2D.npz."""
     if protocol.kind == "within-sequence":
         stem = f"is_revisit_D-{protocol.positive_radius:g}_T-{protocol.time_exclusion:g}"
+        if protocol.queries_from:
+            stem += f"_from-{protocol.queries_from:g}"
     else:
         stem = f"positives_D-{protocol.positive_radius:g}"
     if protocol.position_dims == 2:

@@ -32,6 +32,9 @@ class Protocol(BaseModel):
         None, description="within-sequence: a predicted match farther than positive_radius but not farther than "
                           "this counts neither as TP nor as FP; None: every wrong match is an FP")
     time_exclusion: float = Field(0.0, ge=0, description="within-sequence: seconds a database frame must be older")
+    queries_from: float = Field(0.0, ge=0, description="within-sequence: seconds after the first frame before which "
+                                "no frame is a query (they stay in the database), e.g. the part a model was "
+                                "fine-tuned on")
     num_recall: int = Field(25, ge=1, description="recall@N is reported for N = 1..num_recall")
     num_thresholds: int = Field(1000, ge=1, description="points of the precision-recall sweep")
     threshold_min: float = Field(0.001, description="smallest distance threshold of the sweep")
@@ -46,9 +49,10 @@ class Protocol(BaseModel):
                              f"({self.positive_radius})")
         if self.kind == "within-sequence" and self.time_exclusion <= 0:
             raise ValueError("within-sequence protocols need time_exclusion > 0, or a frame would match itself")
-        if self.kind == "across-sessions" and (self.ignore_radius is not None or self.time_exclusion != 0):
-            raise ValueError("across-sessions protocols have no ignore band and no time exclusion; "
-                             "set ignore_radius=none and time_exclusion=0")
+        if self.kind == "across-sessions" and (self.ignore_radius is not None or self.time_exclusion != 0
+                                               or self.queries_from != 0):
+            raise ValueError("across-sessions protocols have no ignore band, time exclusion or query start; "
+                             "set ignore_radius=none, time_exclusion=0 and queries_from=0")
         return self
 
     def describe(self) -> str:
@@ -56,7 +60,8 @@ class Protocol(BaseModel):
         if self.kind == "across-sessions":
             return f"{self.name}: across sessions, positive {radius}"
         band = f", ignore band to {self.ignore_radius:g} m" if self.ignore_radius is not None else ""
-        return f"{self.name}: within one sequence, positive {radius}, {self.time_exclusion:g} s exclusion{band}"
+        start = f", queries from {self.queries_from:g} s" if self.queries_from else ""
+        return f"{self.name}: within one sequence, positive {radius}, {self.time_exclusion:g} s exclusion{band}{start}"
 
 
 _LOOP_CLOSURE = dict(kind="within-sequence", positive_radius=3.0, position_dims=3, ignore_radius=20.0)

@@ -189,7 +189,8 @@ def evaluate_within_sequence(descriptors: np.ndarray, poses: np.ndarray, times: 
     descriptors = check_descriptors(descriptors, len(positions))
     truth = within_sequence_truth(positions, times, protocol)
     if not truth.is_query.any():
-        raise EvaluationError(f"no frame comes {protocol.time_exclusion:g} s after the first one: "
+        start = f" and at least {protocol.queries_from:g} s after the start" if protocol.queries_from else ""
+        raise EvaluationError(f"no frame comes {protocol.time_exclusion:g} s after the first one{start}: "
                               f"the sequence has no queries under {protocol.name}")
     return score(descriptors, descriptors, positions, positions, truth, protocol, search)
 

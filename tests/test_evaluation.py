@@ -253,7 +253,7 @@ def test_bad_protocols_and_kinds():
         get_protocol("pnv", {"radius": 5})
     with pytest.raises(ProtocolError, match="positive_radius"):
         get_protocol("pnv", {"positive_radius": "far"})
-    with pytest.raises(ProtocolError, match="no ignore band and no time exclusion"):
+    with pytest.raises(ProtocolError, match="no ignore band, time exclusion or query start"):
         get_protocol("pnv", {"time_exclusion": 30})
     with pytest.raises(ProtocolError, match="expected FIELD=VALUE"):
         parse_overrides(["positive_radius"])

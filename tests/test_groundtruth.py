@@ -13,7 +13,7 @@ from lidarplace.evaluation.groundtruth import (
     save_groundtruth,
     within_sequence_truth,
 )
-from lidarplace.evaluation.protocols import get_protocol
+from lidarplace.evaluation.protocols import ProtocolError, get_protocol
 from lidarplace.scans.poses import read_kitti_poses, read_times
 
 KITTI_FRAME_PERIOD = 0.10363
@@ -109,6 +109,28 @@ def test_across_sessions_warns_from_half_the_queries_with_the_share():
     assert "every database frame of 3 of 4 queries (75.0%) lies within the 25 m positive radius" \
         in truth.warnings[0]["message"]
     assert across_sessions_truth(np.array([covered, far, far]), db, get_protocol("pnv")).warnings == []
+
+
+def test_queries_from_keeps_earlier_frames_in_the_database_only():
+    times = np.array([0, 10, 30, 40, 50])
+    positions = np.array([[0, 0, 0], [3, 0, 0], [0.5, 0, 0], [3, 0, 0], [9, 0, 0]], float)
+    truth = within_sequence_truth(positions, times, get_protocol("kitti-logg3d", {"queries_from": 40}))
+    assert truth.is_query.tolist() == [False, False, False, True, True]
+    assert truth.database_size.tolist() == [0, 0, 1, 2, 2]  # frames before 40 s are still retrieved
+    assert [truth.positives[i].tolist() for i in (3, 4)] == [[0, 1], []]
+    assert groundtruth_filename(get_protocol("kitti-logg3d", {"queries_from": 40})) == "is_revisit_D-3_T-30_from-40.npz"
+    with pytest.raises(ProtocolError, match="queries_from"):
+        get_protocol("pnv", {"queries_from": 10})
+
+
+def test_hku1_split_after_70_s_holds_its_revisits_and_near_misses():
+    poses = read_kitti_poses(DATA / "hku_1" / "optimized_poses.txt")
+    times = read_times(DATA / "hku_1" / "times.txt")
+    truth = within_sequence_truth(poses, times, get_protocol("kitti-logg3d", {"ignore_radius": None,
+                                                                              "queries_from": 70}))
+    assert truth.is_query.sum() == 124 and truth.has_positive.sum() == 40
+    assert np.flatnonzero(truth.is_query)[0] == 190
+    assert truth.warnings == []  # without the band, a wrong match can count
 
 
 def test_file_named_by_parameters_round_trips(tmp_path):
