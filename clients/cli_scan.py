@@ -11,9 +11,9 @@ import typer
 from lidarplace.clients.errors import exit_on_input_error
 from lidarplace.scans.io import FORMATS, Scan, read_scan
 from lidarplace.scans.sensors import SensorProfile, get_sensor
-from lidarplace.scans.sequence import open_sequence
+from lidarplace.scans.sequence import open_sequence, slice_sequence
 
-app = typer.Typer(no_args_is_help=True, help="Inspect scans and sequences.")
+app = typer.Typer(no_args_is_help=True, help="Inspect scans and sequences, and cut sequences by time.")
 
 
 def _describe(scan: Scan) -> dict:
@@ -67,3 +67,19 @@ def info(
         if profile is not None:
             report["sensor"] = _sensor_fit(scan, profile)
     typer.echo(json.dumps(report, indent=2))
+
+
+@app.command(name="slice")
+def slice_command(
+    path: Path = typer.Argument(..., help="A sequence with times: KITTI layout, FAST-LIO keyframes, a folder of "
+                                          "scans with poses.csv, or a ROS bag."),
+    out: Path = typer.Option(..., help="New sequence folder (KITTI layout: velodyne/*.bin, poses.txt, times.txt)."),
+    start: float = typer.Option(0.0, "--from", help="Seconds after the first frame: keep frames from here."),
+    until: float = typer.Option(None, help="Seconds after the first frame: keep frames before this (default: all)."),
+    topic: str = typer.Option(None, help="PointCloud2 topic, for a bag with several."),
+) -> None:
+    """Copy the frames of a time window of a sequence, with their poses and times, into a new sequence: for
+    example the part of a drive before its revisits, to fine-tune on while the revisits stay unseen."""
+    with exit_on_input_error():
+        sliced = slice_sequence(open_sequence(path, topic=topic), out, start, until, progress=True)
+    typer.echo(json.dumps({"out": str(out), **sliced}))

@@ -15,11 +15,13 @@ Layouts that `open_sequence` recognises:
 from __future__ import annotations
 
 import os
+import shutil
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from lidarplace.scans.errors import InputError
 from lidarplace.scans.io import SCAN_SUFFIXES, Scan, read_scan, write_kitti_bin, write_pcd
@@ -175,3 +177,28 @@ def write_sequence(
     if times is not None:
         write_times(path / "times.txt", times)
     return count
+
+
+def slice_sequence(sequence: Sequence, out: str | os.PathLike, start: float = 0.0, until: float | None = None,
+                   progress: bool = False) -> dict:
+    """Write the frames from `start` to before `until` seconds after the first frame, with their poses and
+    times, as a new sequence in the KITTI layout (whole or not at all). Returns which frames it took."""
+    out = Path(out)
+    if sequence.times is None:
+        raise SequenceError(sequence.path, "has no times; slicing by time needs one time per frame")
+    if out.exists():
+        raise SequenceError(out, "exists already; expected a new folder")
+    elapsed = sequence.times - sequence.times[0]
+    keep = np.flatnonzero((elapsed >= start) & (elapsed < (np.inf if until is None else until)))
+    if len(keep) == 0:
+        window = f"{start:g} s and {until:g} s" if until is not None else f"{start:g} s and the end"
+        raise SequenceError(sequence.path, f"has no frame between {window} after its first "
+                                           f"(it lasts {elapsed[-1]:.1f} s)")
+    partial = out.with_name(out.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    scans = tqdm((sequence.read(int(i)).points for i in keep), total=len(keep), unit="frame",
+                 desc=f"slice {sequence.name}", disable=not progress)
+    write_sequence(partial, scans, None if sequence.poses is None else sequence.poses[keep], sequence.times[keep])
+    partial.rename(out)
+    return {"frames": len(keep), "first_frame": int(keep[0]), "last_frame": int(keep[-1]),
+            "seconds": [float(elapsed[keep[0]]), float(elapsed[keep[-1]])]}

@@ -1,10 +1,12 @@
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from lidarplace.clients.cli import app
 from lidarplace.scans.sensors import SENSORS
+from lidarplace.scans.sequence import open_sequence
 
 runner = CliRunner()
 
@@ -66,3 +68,31 @@ def test_unknown_sensor_and_missing_path(tmp_path, real_data):
     assert result.exit_code == 2 and "unknown sensor profile 'hdl99'" in result.output
     result = runner.invoke(app, ["scan", "info", str(tmp_path / "none.bin")])
     assert result.exit_code == 2 and "no such file" in result.output
+
+
+def test_scan_slice_copies_a_time_window_with_poses_and_times(real_data, tmp_path):
+    out = tmp_path / "before"
+    result = runner.invoke(app, ["scan", "slice", str(real_data / "hku_1"), "--out", str(out), "--from", "8",
+                                 "--until", "9.4"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    source, sliced = open_sequence(real_data / "hku_1"), open_sequence(out)
+    elapsed = source.times - source.times[0]
+    keep = np.flatnonzero((elapsed >= 8) & (elapsed < 9.4))
+    assert report["frames"] == len(sliced) == len(keep) > 0 and report["first_frame"] == keep[0]
+    np.testing.assert_array_equal(sliced.poses, source.poses[keep])
+    np.testing.assert_array_equal(sliced.times, source.times[keep])
+    np.testing.assert_array_equal(sliced.read(0).xyz, source.read(int(keep[0])).xyz)
+    assert not out.with_name("before.partial").exists()
+
+
+def test_scan_slice_refuses_an_empty_window_and_an_existing_folder(real_data, tmp_path):
+    empty = runner.invoke(app, ["scan", "slice", str(real_data / "hku_1"), "--out", str(tmp_path / "x"),
+                                "--from", "500"])
+    assert empty.exit_code == 2 and "no frame between 500 s" in empty.output and "lasts 123.9 s" in empty.output
+    assert not (tmp_path / "x").exists() and not (tmp_path / "x.partial").exists()
+    (tmp_path / "y").mkdir()
+    taken = runner.invoke(app, ["scan", "slice", str(real_data / "hku_1"), "--out", str(tmp_path / "y")])
+    assert taken.exit_code == 2 and "exists already" in taken.output
+    no_times = runner.invoke(app, ["scan", "slice", str(real_data / "kitti08_pair"), "--out", str(tmp_path / "z")])
+    assert no_times.exit_code == 2 and "error:" in no_times.output
