@@ -64,8 +64,15 @@ def train(
     one_world_batches: bool = typer.Option(TRAINER["one_world_batches"],
                                            help="Draw each batch's anchors from one world, so that its negatives are "
                                                 "other places of that world."),
+    balanced_worlds: bool = typer.Option(TRAINER["balanced_worlds"],
+                                         help="With one-world batches, draw every world equally often instead of "
+                                              "by its number of frames (a short real drive among simulated worlds)."),
     validation_protocol: str = typer.Option(TRAINER["validation_protocol"],
                                             help="Across-sessions protocol of the validation recall@1."),
+    validation_queries_from: float = typer.Option(
+        TRAINER["validation_queries_from"],
+        help="A validation sequence of one session (scored with kitti-logg3d) takes its queries from this many "
+             "seconds after its first frame on, e.g. the revisits after the part sliced off for training."),
     translation: float = typer.Option(Augmentation.translation,
                                       help="Augmentation: uniform x, y shift up to this (m)."),
     dropout: float = typer.Option(Augmentation.dropout, help="Augmentation: drop up to this fraction of points."),
@@ -99,8 +106,8 @@ def train(
             positive_radius=positive_radius, negative_radius=negative_radius, coarse_weight=coarse_weight,
             coarse_positive_radius=coarse_positive_radius, coarse_negative_radius=coarse_negative_radius,
             ordered_weight=ordered_weight, ordered_gap=ordered_gap, ordered_margin=ordered_margin,
-            nearby_negatives=nearby_negatives, one_world_batches=one_world_batches,
-            validation_protocol=validation_protocol,
+            nearby_negatives=nearby_negatives, one_world_batches=one_world_batches, balanced_worlds=balanced_worlds,
+            validation_protocol=validation_protocol, validation_queries_from=validation_queries_from,
             augmentation=Augmentation(yaw=not no_yaw, translation=translation, dropout=dropout, flip=flip),
             network=encoder_options(option), preprocess=encoder_options(preprocess), init=init, cache=cache,
             device=device, seed=seed, resume=resume)

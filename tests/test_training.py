@@ -9,8 +9,8 @@ from lidarplace.clients.cli import app
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.synthetic import simulate
 from lidarplace.training.augment import Augmentation
-from lidarplace.training.data import load_frames
-from lidarplace.training.loop import PairSampler, TrainConfig, pair_masks, train
+from lidarplace.training.data import FrameSet, load_frames
+from lidarplace.training.loop import PairSampler, TrainConfig, pair_masks, train, validation_recalls
 from lidarplace.training.losses import LOSSES, batch_hard_triplet, multi_similarity, ordered_triplets
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -54,6 +54,19 @@ def test_frames_and_cache(world, encoder, frames, tmp_path):
         np.testing.assert_array_equal(a, c)
 
 
+def test_validation_of_one_drive_scores_only_the_queries_after_its_split(frames, encoder):
+    # One drive that passes ten places twice, 100 s apart; its first five returns carry the scans of other places.
+    first = list(range(10))
+    clouds = [frames.clouds[i] for i in first] + [frames.clouds[i + 20] for i in range(5)] \
+        + [frames.clouds[i] for i in range(5, 10)]
+    poses = np.concatenate([frames.poses[first], frames.poses[first]])
+    drive = FrameSet(clouds, poses[:, :3, 3].copy(), poses, np.r_[np.arange(10.0), 100 + np.arange(10.0)],
+                     np.zeros(20, int), np.zeros(20, int), ["drive"])
+    everything = validation_recalls(encoder, drive, "pnv")["recall_at_1"]
+    after_split = validation_recalls(encoder, drive, "pnv", queries_from=105)["recall_at_1"]
+    assert after_split == 1.0 and everything < 1.0
+
+
 def test_pair_masks_and_sampler(frames):
     index = np.array([0, 1, 30, 0])
     positive, negative = pair_masks(frames, index, 3.0, 20.0)
@@ -91,6 +104,18 @@ def test_one_world_batches_keep_each_batch_in_one_world(world, second_world, enc
     mixed = [np.unique(frames.world[PairSampler(frames, 3.0, 30.0, negative_radius=6.0)
                                     .batch(16, np.random.default_rng(seed))]) for seed in range(10)]
     assert any(len(found) == 2 for found in mixed)
+
+
+def test_balanced_worlds_draw_a_small_world_as_often_as_a_large_one(world, second_world, encoder):
+    frames = load_frames([world, second_world], encoder, progress=False)  # 80 and 40 frames
+
+    def share_of_second(balanced: bool) -> float:
+        sampler = PairSampler(frames, 3.0, 30.0, one_world=True, balanced_worlds=balanced)
+        rng = np.random.default_rng(0)
+        return float(np.mean([frames.world[sampler.batch(8, rng)[0]] == 1 for _ in range(600)]))
+
+    assert share_of_second(False) == pytest.approx(1 / 3, abs=0.06)
+    assert share_of_second(True) == pytest.approx(1 / 2, abs=0.06)
 
 
 def test_losses_by_hand():

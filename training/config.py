@@ -38,7 +38,9 @@ class TrainConfig(BaseModel):
     revisit_gap: float = Field(30.0, ge=0)
     nearby_negatives: bool = True
     one_world_batches: bool = True
+    balanced_worlds: bool = False  # one-world batches draw every world equally often, not by its frame count
     validation_protocol: str = "pnv"
+    validation_queries_from: float = Field(0.0, ge=0)  # within-sequence validation: queries from this second on
     augmentation: Augmentation = Augmentation()
     network: dict[str, Any] = {}  # architecture options of the encoder
     preprocess: dict[str, Any] = {}

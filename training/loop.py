@@ -73,7 +73,7 @@ def pair_masks(frames: FrameSet, index: np.ndarray, positive_radius: float,
 
 class PairSampler:
     def __init__(self, frames: FrameSet, positive_radius: float, revisit_gap: float,
-                 negative_radius: float | None = None, one_world: bool = False):
+                 negative_radius: float | None = None, one_world: bool = False, balanced_worlds: bool = False):
         self.positives: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * len(frames)
         self.revisits: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * len(frames)
         for world in np.unique(frames.world):
@@ -96,6 +96,7 @@ class PairSampler:
         anchor_world = frames.world[self.anchors]
         self.world_anchors = ([np.flatnonzero(anchor_world == world) for world in np.unique(anchor_world)]
                               if one_world else [np.arange(len(self.anchors))])
+        self.balanced_worlds = balanced_worlds
 
     def _nearby_anchors(self, frames: FrameSet, radius: float) -> list[np.ndarray]:
         """Per anchor (by position in `anchors`), the anchors of its world between `radius` and 2 `radius`."""
@@ -116,7 +117,7 @@ class PairSampler:
         count = size // 2
         pool = self.world_anchors[0]
         if len(self.world_anchors) > 1:
-            sizes = np.array([len(members) for members in self.world_anchors])
+            sizes = np.array([1 if self.balanced_worlds else len(members) for members in self.world_anchors])
             pool = self.world_anchors[rng.choice(len(sizes), p=sizes / sizes.sum())]
         if self.nearby is None:
             anchors = self.anchors[rng.choice(pool, count, replace=len(pool) < count)]
@@ -143,10 +144,13 @@ def encode_frames(encoder: LearnedEncoder, clouds: list[np.ndarray],
     return vectors, np.stack([description.payload for description in descriptions]) if encoder.reranks else None
 
 
-def validation_recalls(encoder: LearnedEncoder, frames: FrameSet, protocol_name: str) -> dict[str, float]:
+def validation_recalls(encoder: LearnedEncoder, frames: FrameSet, protocol_name: str,
+                       queries_from: float = 0.0) -> dict[str, float]:
     """Mean recall@1 over the worlds of the validation frames, ranked as at query time (`recall_at_1`); for
-    an encoder that re-ranks, also by the cosine of the descriptors alone (`cosine_recall_at_1`)."""
+    an encoder that re-ranks, also by the cosine of the descriptors alone (`cosine_recall_at_1`). A world of
+    one session is scored with kitti-logg3d, its queries taken from `queries_from` seconds after its start."""
     vectors, payloads = encode_frames(encoder, frames.clouds)
+    loop_protocol = get_protocol("kitti-logg3d", {"queries_from": queries_from})
 
     def search(query_rows: np.ndarray, db_rows: np.ndarray, rerank: bool):
         if not rerank:
@@ -167,7 +171,7 @@ def validation_recalls(encoder: LearnedEncoder, frames: FrameSet, protocol_name:
             else:
                 found = np.flatnonzero(frames.session == session_ids[0])
                 result = evaluate_within_sequence(vectors[found], frames.poses[found], frames.times[found],
-                                                  get_protocol("kitti-logg3d"), search(found, found, rerank))
+                                                  loop_protocol, search(found, found, rerank))
             if result["recall_at_1"] is not None:
                 recalls.append(result["recall_at_1"])
         return float(np.mean(recalls)) if recalls else float("nan")
@@ -244,7 +248,8 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
     frames = load_frames(config.sequences, encoder, cache, config.progress)
     validation = load_frames(config.validation, encoder, cache, config.progress) if config.validation else frames
     sampler = PairSampler(frames, config.positive_radius, config.revisit_gap,
-                          config.negative_radius if config.nearby_negatives else None, config.one_world_batches)
+                          config.negative_radius if config.nearby_negatives else None, config.one_world_batches,
+                          config.balanced_worlds)
     log(f"{len(frames)} training frames ({len(sampler.anchors)} with a positive, {sampler.revisit_count} with a "
         f"revisit), {len(validation)} validation frames, {encoder.parameter_count} parameters")
     loss_function = LOSSES[config.loss]
@@ -294,7 +299,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         if average is not None:  # validate and save the averaged weights, train on with the live ones
             live = {name: value.clone() for name, value in encoder.network.state_dict().items()}
             encoder.network.load_state_dict(average.module.state_dict())
-        recalls = validation_recalls(encoder, validation, config.validation_protocol)
+        recalls = validation_recalls(encoder, validation, config.validation_protocol, config.validation_queries_from)
         recall = recalls["recall_at_1"]
         history.append({"epoch": epoch, "loss": float(np.mean(losses)), **recalls})
         cosine = f" (cosine alone {recalls['cosine_recall_at_1']:.3f})" if "cosine_recall_at_1" in recalls else ""
