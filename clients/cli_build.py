@@ -25,6 +25,10 @@ def build(
     batch_size: int = typer.Option(32, min=1, help="Frames encoded and committed together."),
     session: str = typer.Option(None, help="Session name of the places (default: the sequence folder's name)."),
     option: list[str] = typer.Option([], help="Encoder option KEY=VALUE, e.g. mounting_height=1.73 (repeatable)."),
+    rerank: bool = typer.Option(True, help="A new database ranks queries by the encoder's own exact distance "
+                                "where it has one (bspr's match maps, ScanContext's column shifts); --no-rerank "
+                                "ranks by the descriptors' cosine alone (better for a bspr fine-tuned on a "
+                                "narrow-field drive: docs/encoders.md)."),
 ) -> None:
     """Encode a sequence into a place database, in batches; a rerun continues where the last one stopped."""
     try:
@@ -36,7 +40,7 @@ def build(
                 bar.update(frames)
 
             result = build_database(sequence, db, chosen, every=every, batch_size=batch_size, session=session,
-                                    progress=advance)
+                                    progress=advance, rerank=rerank)
     except BUILD_ERRORS as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from None

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lidarplace.index.database import PlaceDatabase
+from lidarplace.index.errors import RankingMismatchError
 from lidarplace.index.store import Place
 from lidarplace.models.encoder import Encoder
 from lidarplace.scans.sequence import open_sequence
@@ -33,8 +34,10 @@ def build_database(
     batch_size: int = 32,
     session: str | None = None,
     progress: Callable[[int, int], None] | None = None,
+    rerank: bool = True,
 ) -> BuildResult:
-    """Encode every `every`-th frame of the sequence into the database (created when missing).
+    """Encode every `every`-th frame of the sequence into the database (created when missing, re-ranking its
+    queries or not as `rerank` says; a database continued keeps its own choice and refuses the other).
     `progress(n, total)` is called once with the frames stored already, then after each committed batch."""
     if int(every) != every or every < 1:
         raise ValueError(f"every must be a positive integer, got {every}")
@@ -45,8 +48,14 @@ def build_database(
     database_path = Path(database_path)
     if database_path.exists() and any(database_path.iterdir()):
         database = PlaceDatabase.open(database_path, encoder=encoder, writable=True)
+        if database.reranks != rerank:
+            database.close()
+            raise RankingMismatchError(f"{database_path}: ranks its queries "
+                                       f"{'re-ranked' if database.reranks else 'by cosine alone'}; continue it "
+                                       f"with rerank {'on (the default)' if database.reranks else 'off (--no-rerank)'}"
+                                       ", or build a new database")
     else:
-        database = PlaceDatabase.create(database_path, encoder)
+        database = PlaceDatabase.create(database_path, encoder, rerank=rerank)
     with database:
         selected = range(0, len(sequence), every)
         stored = database.frames(session)

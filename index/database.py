@@ -1,6 +1,6 @@
 """A place database: a folder with a manifest, a SQLite file of places and a FAISS snapshot.
 
-    manifest.json               format, encoder identity (name, version, config, config_hash, dim)
+    manifest.json               format, encoder identity (name, version, config, config_hash, dim), rerank
     places.sqlite               WAL mode; the source of truth (see `lidarplace.index.store`)
     vectors-g<generation>.faiss FAISS snapshot of generation <generation> (see `lidarplace.index.vectors`)
     writer.lock                 flock held by the one writer
@@ -106,13 +106,19 @@ class PlaceDatabase:
             self._release()
             raise
 
+    @property
+    def reranks(self) -> bool:
+        return bool(self.manifest.get("rerank", True))
+
     # ---- opening -------------------------------------------------------------------------------------
 
     @classmethod
-    def create(cls, path: str | Path, encoder: Encoder | dict[str, Any]) -> PlaceDatabase:
-        """A new, empty database for `encoder`, opened for writing. The folder appears whole or not at all."""
+    def create(cls, path: str | Path, encoder: Encoder | dict[str, Any], rerank: bool = True) -> PlaceDatabase:
+        """A new, empty database for `encoder`, opened for writing. The folder appears whole or not at all.
+        `rerank=False` ranks its queries by the descriptors' cosine alone even where the encoder has an exact
+        distance of its own."""
         path = Path(path)
-        manifest = {"format": FORMAT, "encoder": _identity(encoder)}
+        manifest = {"format": FORMAT, "encoder": _identity(encoder), "rerank": bool(rerank)}
 
         def fill(staging: Path) -> None:
             connection = store.connect(staging / SQLITE)
@@ -447,11 +453,12 @@ class PlaceDatabase:
     def search_descriptions(
         self, encoder: Encoder, descriptions: Sequence[Description], k: int = 10, where: PlaceFilter | None = None
     ) -> list[list[Match]]:
-        """Search with an encoder's descriptions, re-ranked exactly when the encoder can."""
+        """Search with an encoder's descriptions, re-ranked exactly when the encoder can and the database
+        re-ranks (`rerank` of `create`; databases made before it existed do)."""
         check_encoder(self.path, self.manifest, encoder)
         queries = np.stack([description.vector for description in descriptions])
         rerank = None
-        if encoder.reranks:
+        if encoder.reranks and self.reranks:
             def rerank(row, payloads):
                 return encoder.rerank(descriptions[row].payload, payloads)
         return self.search_batch(queries, k, where, rerank)

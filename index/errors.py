@@ -19,6 +19,10 @@ class EncoderMismatchError(DatabaseError):
     """The database was built by another encoder (name, version or config hash differ)."""
 
 
+class RankingMismatchError(DatabaseError):
+    """A build asked to continue a database with the other ranking (re-ranked or cosine alone)."""
+
+
 class WriterBusyError(DatabaseError):
     """Another process or object holds the database's writer lock."""
 

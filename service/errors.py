@@ -16,6 +16,7 @@ from lidarplace.index.errors import (
     DatabaseNotFoundError,
     EncoderMismatchError,
     PlaceError,
+    RankingMismatchError,
     WriterBusyError,
 )
 from lidarplace.models.encoder import EncoderError
@@ -77,6 +78,7 @@ TRANSLATED: list[tuple[type[Exception], type[ApiError]]] = [
     (DatabaseNotFoundError, NotFound),
     (DatabaseExistsError, Conflict),
     (EncoderMismatchError, Conflict),
+    (RankingMismatchError, Conflict),
     (WriterBusyError, Conflict),
     (InputError, MalformedScan),
     (PlaceError, Unprocessable),

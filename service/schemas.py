@@ -123,6 +123,8 @@ class BuildParams(BaseModel):
     every: int = Field(1, ge=1)
     batch_size: int = Field(32, ge=1, le=4096)
     session: str | None = Field(None, min_length=1, max_length=256)
+    rerank: bool = Field(True, description="A new database re-ranks queries by the encoder's exact distance; "
+                                           "false: by cosine alone. A database continued must keep its own.")
 
 
 class EvaluateParams(BaseModel):

@@ -101,3 +101,27 @@ def test_build_errors_are_one_line(sequence, tmp_path):
     assert result.exit_code == 2 and "expected KEY=VALUE" in result.output
     with pytest.raises(ValueError, match="every must be a positive integer"):
         build_database(sequence, tmp_path / "db2", get_encoder("scancontext"), every=0)
+
+
+def test_a_database_built_with_no_rerank_ranks_by_cosine_and_keeps_its_choice(sequence, tmp_path):
+    for name, extra in (("cosine", ["--no-rerank"]), ("exact", [])):
+        result, _ = build("--sequence", sequence, "--db", tmp_path / name, "--encoder", "scancontext", "--every", 10,
+                          *extra)
+        assert result.exit_code == 0, result.output
+    encoder = get_encoder("scancontext")
+    noisy = scene(35) + np.random.default_rng(0).normal(0, 0.3, (3000, 3)).astype(np.float32)
+    query = encoder.describe(noisy)
+    with PlaceDatabase.open(tmp_path / "cosine", encoder=encoder) as db:
+        assert not db.reranks
+        found = db.search_descriptions(encoder, [query], k=5)[0]
+    places = [encoder.describe(scene(match.place.frame)) for match in found]
+    cosine = [1.0 - float(np.dot(query.vector, place.vector)) for place in places]
+    assert [match.distance for match in found] == pytest.approx(cosine, abs=1e-6) and cosine == sorted(cosine)
+    with PlaceDatabase.open(tmp_path / "exact", encoder=encoder) as db:
+        assert db.reranks
+        exact = db.search_descriptions(encoder, [query], k=5)[0]
+    exact_places = np.stack([encoder.describe(scene(match.place.frame)).payload for match in exact])
+    assert [match.distance for match in exact] == pytest.approx(encoder.rerank(query.payload, exact_places).distances)
+    assert exact[0].distance != pytest.approx(found[0].distance, abs=1e-3)
+    result, _ = build("--sequence", sequence, "--db", tmp_path / "cosine", "--encoder", "scancontext", "--every", 5)
+    assert result.exit_code == 2 and "ranks its queries by cosine alone" in result.output

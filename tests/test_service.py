@@ -322,6 +322,17 @@ def test_failed_job_reports_why(service):
     assert done["state"] == "failed" and "across-sessions" in done["error"]
 
 
+def test_a_build_job_without_rerank_makes_a_cosine_database_and_keeps_it(service):
+    write_street(service.data / "sequences/street", 3)
+    params = {"sequence": "street", "database": "c", "encoder": "scancontext", "rerank": False}
+    job = service.post("/v1/jobs", json={"kind": "build", "params": params}).json()
+    assert wait_for(service, job["id"])["state"] == "succeeded"
+    assert json.loads((service.data / "databases/c/manifest.json").read_text())["rerank"] is False
+    again = service.post("/v1/jobs", json={"kind": "build", "params": params | {"rerank": True}}).json()
+    done = wait_for(service, again["id"])
+    assert done["state"] == "failed" and "ranks its queries by cosine alone" in done["error"]
+
+
 def test_cancel_a_queued_job(service):
     write_street(service.data / "sequences/street", 3)
     first = service.post("/v1/jobs", json={"kind": "build", "params": {"sequence": "street", "database": "a"}})

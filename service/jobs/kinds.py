@@ -77,7 +77,7 @@ def run_build(params: BuildParams, context: Context) -> dict:
     path = context.settings.databases_dir / params.database
     created = not path.exists()
     result = build_database(sequence, path, encoder, every=params.every, batch_size=params.batch_size,
-                            session=params.session, progress=progress)
+                            session=params.session, progress=progress, rerank=params.rerank)
     if created:
         remember(path, encoder.name, params.options, context.settings)
     return {"database": params.database, **asdict(result)}
