@@ -162,6 +162,17 @@ class TrainParams(BaseModel):
     network: dict[str, Any] = Field({}, description="Architecture options of the encoder.")
     preprocess: dict[str, Any] = {}
     seed: int | None = None
+    init: str | None = Field(None, description="Fine-tune: 'bundled' (the encoder's bundled weights) or a "
+                                               "checkpoint folder under the job roots.")
+    branch_weight: float | None = Field(None, ge=0)
+    positive_radius: float | None = Field(None, gt=0)
+    negative_radius: float | None = Field(None, gt=0)
+    coarse_weight: float | None = Field(None, ge=0)
+    ordered_weight: float | None = Field(None, ge=0)
+    ordered_gap: float | None = Field(None, gt=0)
+    ordered_margin: float | None = Field(None, gt=0)
+    balanced_worlds: bool | None = None
+    validation_queries_from: float | None = Field(None, ge=0)
 
 
 class JobCreate(BaseModel):

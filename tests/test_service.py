@@ -333,6 +333,20 @@ def test_a_build_job_without_rerank_makes_a_cosine_database_and_keeps_it(service
     assert done["state"] == "failed" and "ranks its queries by cosine alone" in done["error"]
 
 
+def test_a_train_job_fine_tunes_the_bundled_weights(service):
+    write_street(service.data / "sequences/street", 4, period=20.0)  # revisits 30 s apart can be validated
+    params = {"encoder": "bspr", "sequences": ["street"], "init": "bundled", "epochs": 1, "steps_per_epoch": 1,
+              "batch_size": 4, "negative_radius": 4.0, "coarse_weight": 0.0, "learning_rate": 1e-4}
+    job = service.post("/v1/jobs", json={"kind": "train", "params": params}).json()
+    done = wait_for(service, job["id"], timeout=180)
+    assert done["state"] == "succeeded", done["error"]
+    config = json.loads(service.get(f"/v1/jobs/{job['id']}/artifacts/checkpoint/config.json").content)
+    assert config["training"]["config"]["init"].endswith("weights/bspr")
+    assert config["training"]["config"]["negative_radius"] == 4.0 and config["config"]["network"]["dim"] == 256
+    refused = service.post("/v1/jobs", json={"kind": "train", "params": params | {"init": "/etc"}})
+    assert_error(refused, 403, "forbidden", "outside the job roots")
+
+
 def test_cancel_a_queued_job(service):
     write_street(service.data / "sequences/street", 3)
     first = service.post("/v1/jobs", json={"kind": "build", "params": {"sequence": "street", "database": "a"}})

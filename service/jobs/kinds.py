@@ -20,6 +20,7 @@ from lidarplace.index.build import build_database
 from lidarplace.index.database import read_manifest
 from lidarplace.index.errors import DatabaseNotFoundError
 from lidarplace.models.encoder import DEFAULT_ENCODER, Encoder
+from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.sequence import Sequence, open_sequence
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
 from lidarplace.service.errors import Conflict
@@ -166,9 +167,11 @@ def run_train(params: TrainParams, context: Context) -> dict:
     from lidarplace.training.loop import TrainConfig, train
 
     roots = context.settings.roots
+    init = None if params.init is None else (
+        BUNDLED / params.encoder if params.init == "bundled" else confined(params.init, roots, "init"))
     config = TrainConfig(
-        **params.model_dump(exclude={"sequences", "validation"}, exclude_none=True),
-        out=context.artifacts / "checkpoint",
+        **params.model_dump(exclude={"sequences", "validation", "init"}, exclude_none=True),
+        out=context.artifacts / "checkpoint", init=init,
         sequences=[confined(path, roots) for path in params.sequences],
         validation=[confined(path, roots) for path in params.validation], progress=False)
 
@@ -183,5 +186,7 @@ KINDS: dict[str, Kind] = {
     "build": Kind(BuildParams, run_build, lambda p: [p.sequence], lambda p: p.database),
     "evaluate": Kind(EvaluateParams, run_evaluate, evaluate_sequences, lambda p: None),
     "calibrate": Kind(CalibrateParams, run_calibrate, lambda p: [p.sequence], lambda p: p.database),
-    "train": Kind(TrainParams, run_train, lambda p: [*p.sequences, *p.validation], lambda p: None),
+    "train": Kind(TrainParams, run_train,
+                  lambda p: [*p.sequences, *p.validation, *([p.init] if p.init not in (None, "bundled") else [])],
+                  lambda p: None),
 }
