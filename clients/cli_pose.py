@@ -11,6 +11,7 @@ import typer
 from tqdm import tqdm
 
 from lidarplace.clients.errors import INPUT_ERRORS
+from lidarplace.clients.options import encoder_options
 from lidarplace.models.encoder import DEFAULT_ENCODER
 
 # Torch, open3d and scikit-learn load only when a command runs, so `lidarplace --help` stays quick.
@@ -76,6 +77,8 @@ def calibrate(
     every: int = typer.Option(1, min=1, help="Use every K-th frame."),
     k: int = typer.Option(20, min=1, help="Places retrieved per query (hard negatives are found among them)."),
     verify_top: int = typer.Option(3, min=1, help="Candidates registered per query."),
+    encoder_option: list[str] = typer.Option([], help="How the database's encoder is built again, KEY=VALUE, e.g. "
+                                            "checkpoint=FOLDER for one built with --option checkpoint=FOLDER."),
 ) -> None:
     """Choose the descriptor-distance and verification thresholds on a sequence and store them in the database."""
     from lidarplace.index.calibrate import calibrate_database
@@ -87,7 +90,8 @@ def calibrate(
             raise UsageError(f"--verify-top {verify_top} exceeds -k {k}")
         bar, advance = _bar("calibrate")
         with bar:
-            calibration = calibrate_database(db, sequence, precision, every, k, verify_top, progress=advance)
+            calibration = calibrate_database(db, sequence, precision, every, k, verify_top, progress=advance,
+                                             encoder_options=encoder_options(encoder_option) or None)
     typer.echo(json.dumps({"db": str(db), "confidence_threshold": calibration.confidence_threshold,
                            "descriptor_threshold": calibration.descriptor_threshold, **calibration.report}))
 
@@ -116,6 +120,8 @@ def locate_command(
     top: int = typer.Option(5, min=1, help="Places to return."),
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
+    encoder_option: list[str] = typer.Option([], help="How the database's encoder is built again, KEY=VALUE, e.g. "
+                                            "checkpoint=FOLDER for one built with --option checkpoint=FOLDER."),
 ) -> None:
     """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
     from lidarplace.index.database import PlaceDatabase
@@ -127,7 +133,8 @@ def locate_command(
         points = read_scan(scan).points
         with PlaceDatabase.open(db) as database:
             model = _pose_model_of(database, pose_model)
-            located = locate(database, database_encoder(database), points, top, verify_top, pose_model=model)
+            encoder = database_encoder(database, encoder_options(encoder_option) or None)
+            located = locate(database, encoder, points, top, verify_top, pose_model=model)
     typer.echo(json.dumps(located_json(located), indent=2))
 
 
@@ -310,6 +317,8 @@ def evaluate_pose(
     top: int = typer.Option(5, min=1, help="Places retrieved per query."),
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
+    encoder_option: list[str] = typer.Option([], help="How the database's encoder is built again, KEY=VALUE, e.g. "
+                                            "checkpoint=FOLDER for one built with --option checkpoint=FOLDER."),
 ) -> None:
     """Protocol `pose`: position and orientation errors of the verified and APR poses over a query session."""
     from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
@@ -326,7 +335,8 @@ def evaluate_pose(
         bar, advance = _bar("evaluate-pose")
         with bar, PlaceDatabase.open(db) as database:
             model = _pose_model_of(database, pose_model)
-            located = locate_sequence(database, database_encoder(database), query, frames, advance, k=top,
+            located = locate_sequence(database, database_encoder(database, encoder_options(encoder_option) or None),
+                                      query, frames, advance, k=top,
                                       verify_top=verify_top, pose_model=model)
         estimates, top1 = estimates_from_located(located)
         truth = query.poses[frames]

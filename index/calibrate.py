@@ -127,14 +127,17 @@ def with_hard_negatives(located: list[Located], sequence: Sequence, frames: list
 
 def calibrate_database(database_path: str | Path, sequence_path: str | Path, target_precision: float = 0.99,
                        every: int = 1, k: int = 20, verify_top: int = 3, tolerance: Tolerance = Tolerance(),
-                       config: RegistrationConfig = RegistrationConfig(), progress=None) -> Calibration:
-    """Locate every `every`-th frame of the sequence against the database, fit, store and return the calibration."""
+                       config: RegistrationConfig = RegistrationConfig(), progress=None,
+                       encoder_options: dict | None = None) -> Calibration:
+    """Locate every `every`-th frame of the sequence against the database, fit, store and return the calibration
+    (`encoder_options`: how the database's encoder is built again, see `database_encoder`)."""
     sequence = open_sequence(sequence_path)
     if sequence.poses is None:
         raise CalibrationError(f"{sequence_path}: has no poses; calibration needs ground truth")
     frames = list(range(0, len(sequence), every))
     with PlaceDatabase.open(database_path) as database:
-        located = locate_sequence(database, database_encoder(database), sequence, frames, progress=progress, k=k,
+        located = locate_sequence(database, database_encoder(database, encoder_options), sequence, frames,
+                                  progress=progress, k=k,
                                   verify_top=verify_top, calibration=Calibration(), config=config)
     located = with_hard_negatives(located, sequence, frames, PlaceScans(database_path), tolerance, config)
     calibration = fit_calibration(calibration_samples(located, sequence.poses[frames], tolerance, config),

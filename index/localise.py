@@ -69,12 +69,14 @@ def check_pose_model_fits(database: PlaceDatabase, pose_model) -> None:
             f"{centre[1]:.0f})); expected the pose model trained for this database's map")
 
 
-def database_encoder(database: PlaceDatabase) -> Encoder:
-    """The encoder that built the database, from its manifest (checked against its config hash)."""
+def database_encoder(database: PlaceDatabase, options: dict | None = None) -> Encoder:
+    """The encoder that built the database, from `options` (e.g. the checkpoint it was built with) or else
+    from its manifest, checked against the manifest's config hash."""
     try:
-        return encoder_from_identity(database.manifest["encoder"])
+        return encoder_from_identity(database.manifest["encoder"], options)
     except EncoderError as error:
-        raise DatabaseError(f"{database.path}: {error}; pass the encoder that built it explicitly") from None
+        raise DatabaseError(f"{database.path}: {error}; pass the options it was built with, e.g. "
+                            "--encoder-option checkpoint=FOLDER") from None
 
 
 def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int = 5, verify_top: int = 3,

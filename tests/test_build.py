@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from lidarplace.clients.cli import app
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.build import build_database
+from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.sequence import write_sequence
 
@@ -125,3 +126,20 @@ def test_a_database_built_with_no_rerank_ranks_by_cosine_and_keeps_its_choice(se
     assert exact[0].distance != pytest.approx(found[0].distance, abs=1e-3)
     result, _ = build("--sequence", sequence, "--db", tmp_path / "cosine", "--encoder", "scancontext", "--every", 5)
     assert result.exit_code == 2 and "ranks its queries by cosine alone" in result.output
+
+
+def test_a_database_built_from_a_checkpoint_is_located_with_its_encoder_option(sequence, tmp_path):
+    trained = get_encoder("bspr", weights="random", dim=32, bev_width=16, point_width=16, clusters=4, voxel_width=8,
+                          heads=2, preprocess={"points": 256, "max_voxels": 2048})
+    save_checkpoint(tmp_path / "ckpt", "bspr", {"preprocess": trained.preprocess,
+                                                "network": trained.config["network"]}, trained.network.state_dict())
+    result, _ = build("--sequence", sequence, "--db", tmp_path / "db", "--encoder", "bspr", "--every", 50,
+                      "--option", f"checkpoint={tmp_path / 'ckpt'}", "--no-rerank")
+    assert result.exit_code == 0, result.output
+    scan = sequence / "velodyne" / "000100.bin"
+    refused = runner.invoke(app, ["locate", str(scan), "--db", str(tmp_path / "db"), "--verify-top", "0"])
+    assert refused.exit_code == 2 and "--encoder-option checkpoint=FOLDER" in refused.output
+    located = runner.invoke(app, ["locate", str(scan), "--db", str(tmp_path / "db"), "--verify-top", "0",
+                                  "--encoder-option", f"checkpoint={tmp_path / 'ckpt'}"])
+    assert located.exit_code == 0, located.output
+    assert json.loads(located.stdout)["places"][0]["frame"] == 100
