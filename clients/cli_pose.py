@@ -14,6 +14,9 @@ from lidarplace.clients.errors import INPUT_ERRORS
 from lidarplace.clients.options import encoder_options
 from lidarplace.models.encoder import DEFAULT_ENCODER
 
+ENCODER_OPTION_HELP = ("How the database's encoder is built again, KEY=VALUE, e.g. checkpoint=FOLDER for one built "
+                       "with --option checkpoint=FOLDER (repeatable).")
+
 # Torch, open3d and scikit-learn load only when a command runs, so `lidarplace --help` stays quick.
 
 
@@ -77,8 +80,7 @@ def calibrate(
     every: int = typer.Option(1, min=1, help="Use every K-th frame."),
     k: int = typer.Option(20, min=1, help="Places retrieved per query (hard negatives are found among them)."),
     verify_top: int = typer.Option(3, min=1, help="Candidates registered per query."),
-    encoder_option: list[str] = typer.Option([], help="How the database's encoder is built again, KEY=VALUE, e.g. "
-                                            "checkpoint=FOLDER for one built with --option checkpoint=FOLDER."),
+    encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
 ) -> None:
     """Choose the descriptor-distance and verification thresholds on a sequence and store them in the database."""
     from lidarplace.index.calibrate import calibrate_database
@@ -120,8 +122,7 @@ def locate_command(
     top: int = typer.Option(5, min=1, help="Places to return."),
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
-    encoder_option: list[str] = typer.Option([], help="How the database's encoder is built again, KEY=VALUE, e.g. "
-                                            "checkpoint=FOLDER for one built with --option checkpoint=FOLDER."),
+    encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
 ) -> None:
     """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
     from lidarplace.index.database import PlaceDatabase
@@ -317,8 +318,7 @@ def evaluate_pose(
     top: int = typer.Option(5, min=1, help="Places retrieved per query."),
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
-    encoder_option: list[str] = typer.Option([], help="How the database's encoder is built again, KEY=VALUE, e.g. "
-                                            "checkpoint=FOLDER for one built with --option checkpoint=FOLDER."),
+    encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
 ) -> None:
     """Protocol `pose`: position and orientation errors of the verified and APR poses over a query session."""
     from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
