@@ -5,8 +5,7 @@ bundled bspr weights, alone or mixed with the simulated worlds given by `--sim` 
 drawn equally often: with two simulated worlds a third of the batches are real); the frames after it are the
 queries, scored against every frame at least 30 s older under kitti-logg3d without its ignore band
 (`ignore_radius=none`, `queries_from=UNTIL`), so that a wrong match counts as a false positive however small
-the scene. The trainer validates on the same
-queries, so the last epoch is scored, not the best one.
+the scene. The trainer validates on the same queries, so the last epoch is scored, not the best one.
 
 Rows: ScanContext (ring key by cosine, and re-ranked by its column-shift distance), the bundled bspr weights and
 the fine-tuned ones (by cosine, and re-ranked by the match maps as a database query is; among the cosine top 25,
@@ -32,13 +31,12 @@ from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.scoring import evaluate_within_sequence
 from lidarplace.index.database import RERANK_CANDIDATES
 from lidarplace.models.encoder import get_encoder
-from lidarplace.models.learned import LearnedEncoder
+from lidarplace.models.learned import BUNDLED, LearnedEncoder
 from lidarplace.scans.sequence import open_sequence, slice_sequence
 from lidarplace.training.config import TrainConfig
 from lidarplace.training.loop import train
 
 HKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "hku_1"
-BUNDLED = Path(__file__).resolve().parents[1] / "models" / "weights" / "bspr"
 
 # The recipe of docs/encoders.md ("Fine-tuning on your own drive"): the bundled weights' branch losses at a tenth
 # of their first learning rate, a negative radius that fits a room and no coarse losses (their 25 m positives
@@ -50,12 +48,12 @@ RECIPE = dict(learning_rate=1e-4, steps_per_epoch=40, batch_size=16, branch_weig
 def score(spec: str, checkpoint: Path | None, sequence, protocol) -> list[dict]:
     encoder = get_encoder(spec, **({"checkpoint": str(checkpoint)} if checkpoint else {}))
     vectors, payloads = encode_sequence(encoder, sequence, keep_payloads=encoder.reranks, progress=False)
+    weights = str(checkpoint) if checkpoint else ("bundled" if isinstance(encoder, LearnedEncoder) else "-")
     rows = []
     for rerank in (False, True) if encoder.reranks else (False,):
         search = encoder_search(encoder, (vectors, payloads), (vectors, payloads), RERANK_CANDIDATES) \
             if rerank else None
         result = evaluate_within_sequence(vectors, sequence.poses, sequence.times, protocol, search)
-        weights = str(checkpoint) if checkpoint else ("bundled" if isinstance(encoder, LearnedEncoder) else "-")
         rows.append({"encoder": spec, "weights": weights, "rerank": rerank,
                      "queries": result["num_queries"], "revisits": result["num_with_positive"],
                      "recall_at_1": result["recall_at_1"], "max_f1": result["max_f1"],
@@ -83,9 +81,10 @@ def main() -> None:
             print(json.dumps(slice_sequence(sequence, before, until=args.until, progress=True)))
         checkpoint = args.out / "run"
         start = time.perf_counter()
-        train(TrainConfig(encoder="bspr", init=BUNDLED, sequences=[before, *args.sim], validation=[args.sequence],
-                          validation_queries_from=args.until, out=checkpoint, epochs=args.epochs,
-                          balanced_worlds=bool(args.sim), cache=args.out / "cache", **RECIPE), log=print)
+        train(TrainConfig(encoder="bspr", init=BUNDLED / "bspr", sequences=[before, *args.sim],
+                          validation=[args.sequence], validation_queries_from=args.until, out=checkpoint,
+                          epochs=args.epochs, balanced_worlds=bool(args.sim), cache=args.out / "cache", **RECIPE),
+              log=print)
         print(f"training (or resuming) took {(time.perf_counter() - start) / 60:.1f} minutes")
     protocol = get_protocol("kitti-logg3d", {"ignore_radius": None, "queries_from": args.until})
     print(protocol.describe())

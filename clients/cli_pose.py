@@ -93,7 +93,7 @@ def calibrate(
         bar, advance = _bar("calibrate")
         with bar:
             calibration = calibrate_database(db, sequence, precision, every, k, verify_top, progress=advance,
-                                             encoder_options=encoder_options(encoder_option) or None)
+                                             encoder_options=encoder_options(encoder_option))
     typer.echo(json.dumps({"db": str(db), "confidence_threshold": calibration.confidence_threshold,
                            "descriptor_threshold": calibration.descriptor_threshold, **calibration.report}))
 
@@ -134,7 +134,7 @@ def locate_command(
         points = read_scan(scan).points
         with PlaceDatabase.open(db) as database:
             model = _pose_model_of(database, pose_model)
-            encoder = database_encoder(database, encoder_options(encoder_option) or None)
+            encoder = database_encoder(database, encoder_options(encoder_option))
             located = locate(database, encoder, points, top, verify_top, pose_model=model)
     typer.echo(json.dumps(located_json(located), indent=2))
 
@@ -335,9 +335,8 @@ def evaluate_pose(
         bar, advance = _bar("evaluate-pose")
         with bar, PlaceDatabase.open(db) as database:
             model = _pose_model_of(database, pose_model)
-            located = locate_sequence(database, database_encoder(database, encoder_options(encoder_option) or None),
-                                      query, frames, advance, k=top,
-                                      verify_top=verify_top, pose_model=model)
+            located = locate_sequence(database, database_encoder(database, encoder_options(encoder_option)), query,
+                                      frames, advance, k=top, verify_top=verify_top, pose_model=model)
         estimates, top1 = estimates_from_located(located)
         truth = query.poses[frames]
         result = evaluate_poses(truth, estimates, top1)

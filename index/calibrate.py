@@ -137,8 +137,8 @@ def calibrate_database(database_path: str | Path, sequence_path: str | Path, tar
     frames = list(range(0, len(sequence), every))
     with PlaceDatabase.open(database_path) as database:
         located = locate_sequence(database, database_encoder(database, encoder_options), sequence, frames,
-                                  progress=progress, k=k,
-                                  verify_top=verify_top, calibration=Calibration(), config=config)
+                                  progress=progress, k=k, verify_top=verify_top, calibration=Calibration(),
+                                  config=config)
     located = with_hard_negatives(located, sequence, frames, PlaceScans(database_path), tolerance, config)
     calibration = fit_calibration(calibration_samples(located, sequence.poses[frames], tolerance, config),
                                   target_precision)

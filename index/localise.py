@@ -73,7 +73,7 @@ def database_encoder(database: PlaceDatabase, options: dict | None = None) -> En
     """The encoder that built the database, from `options` (e.g. the checkpoint it was built with) or else
     from its manifest, checked against the manifest's config hash."""
     try:
-        return encoder_from_identity(database.manifest["encoder"], options)
+        return encoder_from_identity(database.manifest["encoder"], options or None)
     except EncoderError as error:
         raise DatabaseError(f"{database.path}: {error}; pass the options it was built with, e.g. "
                             "--encoder-option checkpoint=FOLDER") from None

@@ -96,7 +96,8 @@ class PairSampler:
         anchor_world = frames.world[self.anchors]
         self.world_anchors = ([np.flatnonzero(anchor_world == world) for world in np.unique(anchor_world)]
                               if one_world else [np.arange(len(self.anchors))])
-        self.balanced_worlds = balanced_worlds
+        sizes = np.array([1 if balanced_worlds else len(members) for members in self.world_anchors], dtype=float)
+        self.world_shares = sizes / sizes.sum()  # how often each world's anchors make a batch
 
     def _nearby_anchors(self, frames: FrameSet, radius: float) -> list[np.ndarray]:
         """Per anchor (by position in `anchors`), the anchors of its world between `radius` and 2 `radius`."""
@@ -117,8 +118,7 @@ class PairSampler:
         count = size // 2
         pool = self.world_anchors[0]
         if len(self.world_anchors) > 1:
-            sizes = np.array([1 if self.balanced_worlds else len(members) for members in self.world_anchors])
-            pool = self.world_anchors[rng.choice(len(sizes), p=sizes / sizes.sum())]
+            pool = self.world_anchors[rng.choice(len(self.world_anchors), p=self.world_shares)]
         if self.nearby is None:
             anchors = self.anchors[rng.choice(pool, count, replace=len(pool) < count)]
         else:
