@@ -8,7 +8,9 @@ answer on session 02, the share within 2 m and 5 deg, the calibrated confidence 
 the answers with confidence >= 0.9, how many are within 2 m and 5 deg), milliseconds per query; in the run
 folder a reliability plot (`reliability.png`), the validation curve (`validation.png`) and a plan view of the
 test frames coloured by position error (`errors.png`). A run folder that holds a finished or interrupted
-training is resumed, not trained again.
+training is resumed, not trained again. A scene-coordinate model also gets a row for its window of earlier
+scans (`--window`, `--window-spacing`): session 02's LiDAR odometry brings each frame's window together, and the
+worst odometry error within a window is in the row (`reliability_window.png`, `errors_window.png`).
 
 `--hku`: hku_1's frames before its revisits (the first 274) train the model and its last 40 frames (the
 revisits) are measured; no validation session exists there, so the last epoch is kept and the confidence is
@@ -17,7 +19,8 @@ each registered against its top 3 places (voxels 0.4, 0.2, 0.1 m, 8 yaw hypothes
 registration, verified or not).
 
     .venv/bin/python benchmarks/apr.py --worlds var/apr/urban-9101 var/apr/campus-9102 --out var/apr/bench \\
-        --minutes 25 [--method apr --epochs 150] [--scr-config '{"grid": "cartesian"}'] [--hku] [--threads 2]
+        --minutes 25 [--method apr --epochs 150 [--apr-config '{"point_backbone": "randla"}']]
+        [--scr-config '{"grid": "cartesian"}'] [--window 5 --window-spacing 15] [--hku] [--threads 2]
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lidarplace.models.apr_config import AprError, preset
-from lidarplace.models.scene_coordinates import ScrConfig
+from lidarplace.index.odometry import lidar_odometry
+from lidarplace.models.apr_config import AprConfig, AprError, preset
+from lidarplace.models.scene_coordinates import ScrConfig, travelled, window_frames
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
@@ -119,31 +123,80 @@ def measure(regressor, sequence) -> tuple[dict, np.ndarray, np.ndarray, np.ndarr
     return result, np.asarray(confidence), right, np.stack(poses)
 
 
+def measure_window(regressor, sequence, odometry: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+    """`measure` with each frame's window of earlier frames, picked and brought together by `odometry`."""
+    path_m, clouds = travelled(odometry), {}
+    poses, confidence, seconds = [], [], []
+    for frame in range(len(sequence)):
+        chosen = window_frames(path_m, frame, regressor.window)
+        for index in chosen:
+            if index not in clouds:
+                clouds[index] = sequence.read(index).points
+        start = time.perf_counter()
+        pose, value = regressor.predict_window([clouds[i] for i in chosen],
+                                               np.linalg.inv(odometry[frame]) @ odometry[chosen])
+        seconds.append(time.perf_counter() - start)
+        poses.append(pose)
+        confidence.append(value)
+        clouds = {index: cloud for index, cloud in clouds.items() if index in chosen}
+    errors, right = summary(np.stack(poses), sequence.poses)
+    result = {**errors, "frames": len(sequence), "ms_per_query": 1e3 * float(np.median(seconds))}
+    return result, np.asarray(confidence), right, np.stack(poses)
+
+
+def odometry_drift(odometry: np.ndarray, truth: np.ndarray, window) -> float:
+    """The largest position error of any window's scan in its newest scan's frame, odometry against the truth."""
+    path_m, worst = travelled(odometry), 0.0
+    for frame in range(len(truth)):
+        chosen = window_frames(path_m, frame, window)
+        estimated = np.linalg.inv(odometry[frame]) @ odometry[chosen]
+        true = np.linalg.inv(truth[frame]) @ truth[chosen]
+        worst = max(worst, float(pose_errors(estimated, true)[0].max()))
+    return worst
+
+
 def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
     sensor = infer_sensor(open_sequence(maps[0]))
     budget = {"max_minutes": args.minutes, **({} if args.epochs is None else {"epochs": args.epochs})}
     started = time.perf_counter()
     if args.method == "apr":
-        config = TrainingConfig(**budget, model=preset(args.preset, sensor=sensor))
+        config = TrainingConfig(**budget, model=preset(args.preset, **args.apr_config, sensor=sensor))
         regressor = train_pose_model(maps, out, config, validation, args.cache)
     else:
-        config = ScrTrainingConfig(**budget, model=ScrConfig.from_dict({**args.scr_config, "sensor": sensor}))
+        config = ScrTrainingConfig(**budget, model=ScrConfig.from_dict({**args.scr_config, "sensor": sensor}),
+                                   window_scans=args.window, window_spacing_m=args.window_spacing)
         regressor = train_scene_coordinates(maps, out, config, validation, args.cache)
     return regressor, sensor, time.perf_counter() - started
 
 
-def world_row(world: Path, args) -> dict:
+def world_rows(world: Path, args) -> list[dict]:
     out = args.out / world.name
     regressor, sensor, wall = train([world / "00"], world / "01", out, args)
     test = open_sequence(world / "02")
-    result, confidence, right, poses = measure(regressor, test)
+    training = {"sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
+                "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"],
+                "this_run_minutes": wall / 60}
+    rows = [{"world": world.name, **training, **measured(regressor, test, measure(regressor, test), out, "")}]
+    if getattr(regressor, "window", None) is not None:  # a scene-coordinate model fitted with a window
+        started = time.perf_counter()
+        odometry = lidar_odometry(test)
+        window = regressor.window
+        rows.append({"world": f"{world.name} window {window.scans}x{window.spacing_m:g} m", **training,
+                     "odometry_seconds": time.perf_counter() - started,
+                     "odometry_worst_m": odometry_drift(odometry, test.poses, window),
+                     **measured(regressor, test, measure_window(regressor, test, odometry), out, "_window")})
+    return rows
+
+
+def measured(regressor, test, measurement: tuple, out: Path, suffix: str) -> dict:
+    """A row's figures from `measure`'s answer, with its reliability plot and error map drawn."""
+    result, confidence, right, poses = measurement
     confident = confidence >= 0.9
-    plot_reliability(confidence, right, out / "reliability.png", f"{world.name}, session 02")
-    plot_error_map(open_sequence(world / "00").poses, test.poses, poses, out / "errors.png",
-                   f"{world.name}: position error of each session-02 frame")
-    return {"world": world.name, "sensor": sensor, "training_minutes": regressor.info["seconds"] / 60,
-            "epochs": regressor.info["epochs"], "best_epoch": regressor.info["best_epoch"],
-            "this_run_minutes": wall / 60, **result, "confident": int(confident.sum()),
+    what = f"{out.name}, session 02{suffix.replace('_', ', ')}"
+    plot_reliability(confidence, right, out / f"reliability{suffix}.png", what)
+    plot_error_map(open_sequence(Path(regressor.info["sequences"][0])).poses, test.poses, poses,
+                   out / f"errors{suffix}.png", f"{what}: position error of each frame")
+    return {**result, "confident": int(confident.sum()),
             "confident_within": float(right[confident].mean()) if confident.any() else None}
 
 
@@ -192,20 +245,23 @@ def hku_rows(args) -> list[dict]:
     return rows
 
 
-def scr_overrides(text: str) -> dict:
-    """`--scr-config`: a JSON object of ScrConfig fields, checked (by building the config) before anything is
-    trained."""
-    try:
-        values = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise argparse.ArgumentTypeError(f"not JSON ({error}): {text!r}") from None
-    if not isinstance(values, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON object of ScrConfig fields, got {text!r}")
-    try:
-        ScrConfig.from_dict(values)
-    except (TypeError, AprError) as error:
-        raise argparse.ArgumentTypeError(f"{error}; expected fields of ScrConfig") from None
-    return values
+def config_overrides(name: str, build):
+    """An argparse type: a JSON object of `name` fields, checked (by `build(values)`) before anything is trained."""
+
+    def parse(text: str) -> dict:
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise argparse.ArgumentTypeError(f"not JSON ({error}): {text!r}") from None
+        if not isinstance(values, dict):
+            raise argparse.ArgumentTypeError(f"expected a JSON object of {name} fields, got {text!r}")
+        try:
+            build(values)
+        except (TypeError, AprError) as error:
+            raise argparse.ArgumentTypeError(f"{error}; expected fields of {name}") from None
+        return values
+
+    return parse
 
 
 def main() -> None:
@@ -215,23 +271,32 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=None, help="prepared frames (default DATA/cache/apr)")
     parser.add_argument("--method", choices=("scene-coordinates", "apr"), default="scene-coordinates")
     parser.add_argument("--preset", default="cpu", help="apr only")
-    parser.add_argument("--scr-config", type=scr_overrides, default={},
+    parser.add_argument("--scr-config", type=config_overrides("ScrConfig", ScrConfig.from_dict), default={},
                         help="scene-coordinates only: ScrConfig fields to change, as JSON")
+    parser.add_argument("--apr-config", type=config_overrides("AprConfig", lambda values: AprConfig(**values)),
+                        default={}, help='apr only: AprConfig fields to change, as JSON, e.g. '
+                                         '\'{"point_backbone": "randla"}\'')
     parser.add_argument("--epochs", type=int, default=None, help="default: the method's")
     parser.add_argument("--minutes", type=float, default=60.0, help="training wall-time budget per map")
+    parser.add_argument("--window", type=int, default=5,
+                        help="scene-coordinates: also measure the window of this many scans (>= 2; 0: none), "
+                             "their poses from LiDAR odometry of the test session")
+    parser.add_argument("--window-spacing", type=float, default=15.0, help="metres of path between window scans")
     parser.add_argument("--hku", action="store_true")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     if args.scr_config and args.method != "scene-coordinates":
-        parser.error("--scr-config sets scene-coordinate options; --method apr takes --preset")
+        parser.error("--scr-config sets scene-coordinate options; --method apr takes --preset and --apr-config")
+    if args.apr_config and args.method != "apr":
+        parser.error("--apr-config sets APR options; --method scene-coordinates takes --scr-config")
     torch.set_num_threads(args.threads)
-    rows = [world_row(world, args) for world in args.worlds]
+    rows = [row for world in args.worlds for row in world_rows(world, args)]
     if args.hku:
         rows += hku_rows(args)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "apr_benchmark.json").write_text(json.dumps({"method": args.method, "rows": rows}, indent=2))
     print(f"method: {args.method}")
-    print(f"{'map':<34} {'wall min':>8} {'train min':>9} {'epochs':>7} {'pos med':>8} {'pos p90':>8} {'ori med':>8} "
+    print(f"{'map':<40} {'wall min':>8} {'train min':>9} {'epochs':>7} {'pos med':>8} {'pos p90':>8} {'ori med':>8} "
           f"{'ori p90':>8} "
           f"{'<=2m5d':>7} {'conf>=.9':>9} {'ms':>6}")
     for row in rows:
@@ -240,7 +305,7 @@ def main() -> None:
         train_minutes = f"{row['training_minutes']:.1f}" if "training_minutes" in row else ""
         wall = f"{row['this_run_minutes']:.1f}" if "this_run_minutes" in row else ""
         epochs = f"{row['best_epoch']}/{row['epochs']}" if "epochs" in row else ""
-        print(f"{row['world']:<34} {wall:>8} {train_minutes:>9} {epochs:>7} {row['position_median_m']:8.2f} "
+        print(f"{row['world']:<40} {wall:>8} {train_minutes:>9} {epochs:>7} {row['position_median_m']:8.2f} "
               f"{row['position_p90_m']:8.2f} {row['orientation_median_deg']:8.2f} {row['orientation_p90_deg']:8.2f} "
               f"{row['within_2m_5deg']:7.2f} {confident:>9} {row['ms_per_query']:6.1f}")
     print(f"table: {args.out / 'apr_benchmark.json'}")

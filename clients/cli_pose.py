@@ -123,19 +123,29 @@ def locate_command(
     verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
     encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
+    earlier: list[Path] = typer.Option([], help="An earlier scan of the same drive, for a pose model with a window "
+                                                "(repeatable, oldest first; docs/pose.md)."),
+    odometry: Path = typer.Option(None, help="With --earlier: KITTI-layout poses of the earlier scans and then the "
+                                             "query, one line each, in any one frame (e.g. the robot's odometry)."),
 ) -> None:
     """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
     from lidarplace.index.database import PlaceDatabase
     from lidarplace.index.localise import database_encoder, locate, located_json
     from lidarplace.scans.io import read_scan
+    from lidarplace.scans.poses import read_kitti_poses
 
     with _exit_on_bad_input():
         _check_verify_top(verify_top, top)
+        if odometry is not None and not earlier:
+            raise UsageError("--odometry gives the poses of --earlier scans; pass those too")
         points = read_scan(scan).points
+        window = [read_scan(path).points for path in earlier]
+        poses = read_kitti_poses(odometry) if odometry is not None else None
         with PlaceDatabase.open(db) as database:
             model = _pose_model_of(database, pose_model)
             encoder = database_encoder(database, encoder_options(encoder_option))
-            located = locate(database, encoder, points, top, verify_top, pose_model=model)
+            located = locate(database, encoder, points, top, verify_top, pose_model=model, earlier=window,
+                             odometry=poses)
     typer.echo(json.dumps(located_json(located), indent=2))
 
 
@@ -193,6 +203,10 @@ def train_pose(
                                         "epoch (PELoc: 0.05)."),
     kp_cl: float = typer.Option(0.0, min=0.0, help="scene-coordinates only: weight of PELoc's key-point contrastive "
                                                    "loss on the cell features (the paper: 2; 0: off)."),
+    window: int = typer.Option(5, min=0, help="scene-coordinates only: also fit a window of this many scans of a "
+                                              "drive (the query and earlier ones, with their odometry) on the "
+                                              "validation session (0: none; docs/pose.md)."),
+    window_spacing: float = typer.Option(15.0, help="Metres of path between a window's scans."),
     max_minutes: float = typer.Option(0.0, help="Stop after the epoch that ends past this many minutes (0: none)."),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda."),
     cache: Path = typer.Option(None, help="Folder of prepared frames (default DATA/cache/scr or DATA/cache/apr)."),
@@ -232,8 +246,10 @@ def train_pose(
                 regressor, model = _train_apr(sequences, out, validation, preset, fields, budget, augment, rft,
                                               cache, progress, config)
             else:
-                regressor, model = _train_scene_coordinates(sequences, out, validation, fields, budget, kp_cl,
-                                                            cache, progress, config)
+                window_fields = {"window_scans": window, "window_spacing_m": window_spacing}
+                regressor, model = _train_scene_coordinates(sequences, out, validation, fields,
+                                                            {**budget, **window_fields}, kp_cl, cache, progress,
+                                                            config)
         finally:
             for bar in bars.values():
                 bar.close()

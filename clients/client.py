@@ -25,10 +25,12 @@ import numpy as np
 from pydantic import TypeAdapter
 
 from lidarplace.models.encoder import DEFAULT_ENCODER
+from lidarplace.service.scans import CONTENT_TYPES
 from lidarplace.service.schemas import DatabaseInfo, Job, PlaceInfo, PlacesAdded, QueryResult, Trajectory
 
 ScanInput = str | os.PathLike | bytes | np.ndarray
 FINAL_STATES = ("succeeded", "failed", "cancelled", "interrupted")
+FORMAT_TYPES = {format: media for media, format in CONTENT_TYPES.items() if format}  # a multipart part's type
 
 
 class ApiError(Exception):
@@ -154,17 +156,26 @@ class _Endpoints:
     def query(self, database: str, scan: ScanInput, top_n: int | None = None, format: str | None = None,
               sessions: list[str] | None = None, time_range: tuple[float | None, float | None] | None = None,
               near: tuple[float, float] | None = None, radius: float | None = None,
-              verify_top: int | None = None) -> QueryResult:
+              verify_top: int | None = None, earlier: list[ScanInput] = (),
+              odometry: np.ndarray | None = None) -> QueryResult:
         """Top-N places; `verify_top` places registered for a pose (default: 1 where the database keeps place
-        scans, else 0)."""
-        content, format, _ = scan_body(scan, format)
+        scans, else 0). `earlier`: scans of the same drive before this one (oldest first) for a pose model with a
+        window, with `odometry`, the (K, 4, 4) poses of them and this scan last, in any one frame."""
         time_from, time_to = time_range or (None, None)
         near_x, near_y = near or (None, None)
-        params = _present({"top_n": top_n, "format": format, "session": sessions, "time_from": time_from,
-                           "time_to": time_to, "near_x": near_x, "near_y": near_y, "radius": radius,
-                           "verify_top": verify_top})
-        return self._send(Call("POST", f"/v1/databases/{database}/query", params=params, content=content,
-                               headers={"content-type": "application/octet-stream"}, parse=_model(QueryResult)))
+        params = _present({"top_n": top_n, "session": sessions, "time_from": time_from, "time_to": time_to,
+                           "near_x": near_x, "near_y": near_y, "radius": radius, "verify_top": verify_top})
+        path = f"/v1/databases/{database}/query"
+        if not len(earlier):
+            content, format, _ = scan_body(scan, format)
+            return self._send(Call("POST", path, params=_present({**params, "format": format}), content=content,
+                                   headers={"content-type": "application/octet-stream"}, parse=_model(QueryResult)))
+        files = []
+        for part, value in [*(("earlier", e) for e in earlier), ("scan", scan)]:
+            content, chosen, name = scan_body(value, format)
+            files.append((part, (name, content, FORMAT_TYPES.get(chosen, "application/octet-stream"))))
+        data = None if odometry is None else {"odometry": json.dumps(np.asarray(odometry, float).tolist())}
+        return self._send(Call("POST", path, params=params, files=files, data=data, parse=_model(QueryResult)))
 
     # ---- jobs
     def submit_job(self, kind: str, **params: Any) -> Job:

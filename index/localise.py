@@ -24,7 +24,9 @@ from lidarplace.index.errors import DatabaseError
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.store import PlaceFilter
 from lidarplace.index.verify import Calibration, RegistrationConfig, Verification, verify
+from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Description, Encoder, EncoderError, encoder_from_identity
+from lidarplace.scans.poses import PoseFileError, check_poses
 from lidarplace.scans.sequence import Sequence
 
 APR_SEARCH_RADIUS = 10.0  # metres around the APR position searched when no retrieved place verifies
@@ -51,6 +53,7 @@ class Located:
     apr_calibrated: bool = False
     apr_method: str | None = None
     seconds: dict = field(default_factory=dict)  # describe, search, registration, apr
+    apr_scans: int = 0  # scans the APR pose came from: 1, or a window's
 
 
 def check_pose_model_fits(database: PlaceDatabase, pose_model) -> None:
@@ -79,14 +82,39 @@ def database_encoder(database: PlaceDatabase, options: dict | None = None) -> En
                             "--encoder-option checkpoint=FOLDER") from None
 
 
+def window_poses(odometry: np.ndarray, scans: int) -> np.ndarray:
+    """(K, 4, 4): each scan of a window in the newest one's frame, from their poses in any one frame (newest last)."""
+    odometry = np.asarray(odometry, np.float64)
+    if odometry.shape != (scans, 4, 4):
+        raise AprError(f"expected one 4x4 pose per scan of the window ({scans}, newest last), got an array of "
+                       f"shape {odometry.shape}")
+    try:
+        check_poses(odometry, "odometry")
+    except PoseFileError as error:
+        raise AprError(str(error)) from None
+    if np.abs(odometry[:, 3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise AprError("odometry: a pose's last row is not 0 0 0 1")
+    return np.linalg.inv(odometry[-1]) @ odometry
+
+
 def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int = 5, verify_top: int = 3,
            scans: PlaceScans | None = None, calibration: Calibration | None = None,
            config: RegistrationConfig = RegistrationConfig(), pose_model: PoseModel | None = None,
-           where: PlaceFilter | None = None, description: Description | None = None) -> Located:
+           where: PlaceFilter | None = None, description: Description | None = None,
+           earlier: list[np.ndarray] = (), odometry: np.ndarray | None = None) -> Located:
     """Top-`k` places of a scan, the first `verify_top` of them registered, and the query's pose; with
-    `description`, the encoder's description of `points` computed already."""
+    `description`, the encoder's description of `points` computed already. `earlier`: scans of the same drive
+    before this one (oldest first) for a pose model with a window, with `odometry`, the (K, 4, 4) poses of all
+    of them and this one last, in any one frame."""
     if int(verify_top) != verify_top or not 0 <= verify_top <= k:
         raise DatabaseError(f"verify_top must be an integer in [0, k={k}], got {verify_top}")
+    if len(earlier):
+        if not hasattr(pose_model, "predict_window"):
+            raise AprError("earlier scans are for a pose model with a window; " + (
+                "there is no pose model" if pose_model is None else f"this one ({pose_model.method}) takes one scan"))
+        if odometry is None:
+            raise AprError("earlier scans need their poses: odometry, one pose per scan (newest last) in any one frame")
+        newest_T_scans = window_poses(odometry, len(earlier) + 1)
     scans = scans or PlaceScans(database.path)
     calibration = calibration or Calibration.load(database.path)
     seconds = {}
@@ -103,7 +131,10 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
         # the database's encoder (checked against its manifest by the search) made the place descriptor the pose
         # model takes: no need to compute it again
         place = description.vector if pose_model.place_hash == database.manifest["encoder"]["config_hash"] else None
-        apr_pose, apr_confidence = pose_model.predict(points, place)
+        if len(earlier):
+            apr_pose, apr_confidence = pose_model.predict_window([*earlier, points], newest_T_scans, place)
+        else:
+            apr_pose, apr_confidence = pose_model.predict(points, place)
         seconds["apr"] = time.perf_counter() - start
         prior_yaws = [_relative_yaw(match, apr_pose) for match in matches[:verify_top]]
     start = time.perf_counter()
@@ -124,8 +155,10 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
         pose, source, confidence = apr_pose, "apr", float(apr_confidence)
     else:
         pose, source, confidence = None, "none", 0.0
-    return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence,
-                   pose_model is not None and pose_model.calibrated, pose_model and pose_model.method, seconds)
+    calibrated = pose_model is not None and (pose_model.window.confidence.calibrated if len(earlier)
+                                             else pose_model.calibrated)
+    return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence, calibrated,
+                   pose_model and pose_model.method, seconds, len(earlier) + 1 if pose_model is not None else 0)
 
 
 def _near_apr(database: PlaceDatabase, encoder: Encoder, description, apr_pose: np.ndarray,
@@ -192,5 +225,5 @@ def located_json(located: Located) -> dict:
             "confidence": round(located.confidence, 4), "calibrated": located.verification.calibrated,
             "apr": None if located.apr_pose is None else
             {"pose": _pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4),
-             "calibrated": located.apr_calibrated, "method": located.apr_method},
+             "calibrated": located.apr_calibrated, "method": located.apr_method, "scans": located.apr_scans},
             "seconds": {key: round(value, 4) for key, value in located.seconds.items()}}

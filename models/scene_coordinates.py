@@ -330,10 +330,58 @@ class SceneCoordinatePrediction:
     cells: np.ndarray  # (B,) cells that gave a correspondence
 
 
+@dataclass(frozen=True)
+class ScanWindow:
+    """STCLoc's temporal constraint for scene coordinates: the newest scan's pose from one RANSAC over the
+    correspondences of `scans` scans of the drive, picked `spacing_m` of path apart and brought into the newest
+    scan's frame by their odometry. Its own confidence model, fitted on windows of the validation session."""
+
+    scans: int = 5
+    spacing_m: float = 15.0
+    confidence: ConfidenceModel = ConfidenceModel()
+
+    def __post_init__(self):
+        if self.scans < 2 or not self.spacing_m > 0:
+            raise AprError(f"a window takes at least 2 scans at a positive spacing, got {self.scans} scans "
+                           f"{self.spacing_m} m apart")
+
+
+def travelled(poses: np.ndarray) -> np.ndarray:
+    """(N,) metres of path in the plane from the first pose to each."""
+    steps = np.linalg.norm(np.diff(np.asarray(poses)[:, :2, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def window_frames(path_m: np.ndarray, frame: int, window: ScanWindow) -> list[int]:
+    """The frames of a drive that a window ending at `frame` takes, oldest first: for j = 1 .. scans - 1 the
+    last frame at least j * spacing_m of path (`travelled`) before it, then `frame`; fewer near the drive's start."""
+    chosen = [frame]
+    for step in range(1, window.scans):
+        earlier = np.flatnonzero(path_m[:frame + 1] <= path_m[frame] - step * window.spacing_m)
+        if not len(earlier):
+            break
+        chosen.append(int(earlier[-1]))
+    return chosen[::-1]
+
+
+def solve_window(found: list[tuple], newest_T_scans: np.ndarray, config: ScrConfig, rng: np.random.Generator
+                 ) -> SceneCoordinatePrediction:
+    """The newest scan's pose from the correspondences of a window's scans (`scan_correspondences` of each, oldest
+    first) and their poses in its frame: one RANSAC over all of them, each scan drawn as often as the others."""
+    sources, worlds, weights = [], [], []
+    for (source, world, probability, _), moved in zip(found, newest_T_scans, strict=True):
+        sources.append(source @ moved[:3, :3].T + moved[:3, 3])
+        worlds.append(world)
+        weights.append(probability / max(probability.sum(), 1e-9))
+    pose, count = solve_pose(np.concatenate(sources), np.concatenate(worlds), config, rng, np.concatenate(weights))
+    return SceneCoordinatePrediction(pose[None], np.asarray([count]), np.asarray([sum(f[3] for f in found)]))
+
+
 @dataclass
 class SceneCoordinateRegressor:
     """A trained scene-coordinate network with its classes and confidence: `predict(points) -> (world_T_query,
-    confidence)`, the interface of `lidarplace.models.apr.PoseRegressor`."""
+    confidence)`, the interface of `lidarplace.models.apr.PoseRegressor`; with a fitted `window`,
+    `predict_window` takes the drive's earlier scans too."""
 
     net: SceneCoordinateNet
     classes: WorldCells
@@ -341,6 +389,7 @@ class SceneCoordinateRegressor:
     info: dict = field(default_factory=dict)
     confidence: ConfidenceModel = ConfidenceModel()  # of log(1 + inliers), log(1 + outliers); uncalibrated: the
     # inlier share
+    window: ScanWindow | None = None
     method = "scene-coordinates"
 
     @property
@@ -356,31 +405,45 @@ class SceneCoordinateRegressor:
         name = self.config.place_encoder
         return place_encoder(name).config_hash if name else None
 
+    def scan_correspondences(self, image: np.ndarray, place: np.ndarray | None, centroids: np.ndarray,
+                             counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """One prepared scan's (M, 3) sensor-frame points, their predicted (M, 3) world points and class
+        probabilities, and how many cells offered them."""
+        device = next(self.net.parameters()).device
+        cells = np.flatnonzero(counts >= self.config.min_points)
+        self.net.eval()
+        with torch.no_grad():
+            logits, offsets = self.net(torch.as_tensor(image[None], device=device),
+                                       None if place is None else torch.as_tensor(place[None], device=device),
+                                       torch.as_tensor(cells, device=device)[None])
+        world, cell, probability = world_candidates(logits[0], offsets[0], self.classes, self.config.candidates)
+        return np.asarray(centroids[cells][cell], np.float64), world, probability, len(cells)
+
     def correspondences(self, images: np.ndarray, places: np.ndarray | None, centroids: np.ndarray,
                         counts: np.ndarray, seed: int = 0) -> SceneCoordinatePrediction:
         """Poses from prepared inputs: (B, 4, R, S) grid images, (B, place_dim) descriptors, (B, R*S, 3) cell
         centroids and (B, R*S) counts."""
         rng = np.random.default_rng(seed)
-        device = next(self.net.parameters()).device
         poses, inliers, used = [], [], []
-        self.net.eval()
-        with torch.no_grad():
-            for index in range(len(images)):
-                cells = np.flatnonzero(counts[index] >= self.config.min_points)
-                place = None if places is None else torch.as_tensor(places[index:index + 1], device=device)
-                logits, offsets = self.net(torch.as_tensor(images[index:index + 1], device=device), place,
-                                           torch.as_tensor(cells, device=device)[None])
-                world, cell, probability = world_candidates(logits[0], offsets[0], self.classes,
-                                                            self.config.candidates)
-                pose, count = solve_pose(centroids[index][cells][cell], world, self.config, rng, probability)
-                poses.append(pose)
-                inliers.append(count)
-                used.append(len(cells))
+        for index in range(len(images)):
+            source, world, probability, cells = self.scan_correspondences(
+                images[index], None if places is None else places[index], centroids[index], counts[index])
+            pose, count = solve_pose(source, world, self.config, rng, probability)
+            poses.append(pose)
+            inliers.append(count)
+            used.append(cells)
         return SceneCoordinatePrediction(np.stack(poses), np.asarray(inliers), np.asarray(used))
 
-    def predict_batch(self, clouds: list[np.ndarray], places: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
-        """The poses and confidences of several scans; a scan its sensor profile cannot have seen is refused."""
+    def window_correspondences(self, inputs: list[tuple], places: np.ndarray | None, newest_T_scans: np.ndarray,
+                               seed: int = 0) -> SceneCoordinatePrediction:
+        """The newest scan's pose from the prepared inputs (`prepare_scan`) of a window's scans, oldest first, and
+        each one's pose in the newest scan's frame (4x4, the last the identity): `solve_window`."""
+        found = [self.scan_correspondences(image, None if places is None else places[index], centroids, counts)
+                 for index, (image, centroids, counts) in enumerate(inputs)]
+        return solve_window(found, newest_T_scans, self.config, np.random.default_rng(seed))
+
+    def _prepared(self, clouds: list[np.ndarray]) -> list[tuple]:
+        """Each scan's `prepare_scan` inputs; a scan its sensor profile cannot have seen is refused."""
         profile = get_sensor(self.config.sensor)
         inputs = []
         for cloud in clouds:
@@ -392,20 +455,52 @@ class SceneCoordinateRegressor:
                 raise AprError(f"the scan does not look like one of the pose model's sensor ({self.config.sensor}): "
                                f"{problem}; expected a scan from the sensor the model was trained on")
             inputs.append(prepare_scan(cloud[:, :3], self.config))
+        return inputs
+
+    def predict_batch(self, clouds: list[np.ndarray], places: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The poses and confidences of several scans; a scan its sensor profile cannot have seen is refused."""
+        inputs = self._prepared(clouds)
         if places is None:
             places = place_descriptors([np.asarray(c) for c in clouds], self.config)
         prediction = self.correspondences(np.stack([i[0] for i in inputs]), places,
                                           np.stack([i[1] for i in inputs]), np.stack([i[2] for i in inputs]))
         return prediction.poses, self.pose_confidence(prediction)
 
-    def pose_confidence(self, prediction: SceneCoordinatePrediction) -> np.ndarray:
-        if not self.calibrated:
+    def pose_confidence(self, prediction: SceneCoordinatePrediction, model: ConfidenceModel | None = None
+                        ) -> np.ndarray:
+        model = self.confidence if model is None else model
+        if not model.calibrated:
             return prediction.inliers / np.maximum(prediction.cells, 1)
-        return self.confidence(inlier_features(prediction))
+        return model(inlier_features(prediction))
 
     def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         poses, confidence = self.predict_batch([points], None if place is None else np.asarray(place)[None])
         return poses[0], float(confidence[0])
+
+    def predict_window(self, clouds: list[np.ndarray], newest_T_scans: np.ndarray, place: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, float]:
+        """The pose and confidence of the last of `clouds` (a drive's scans, oldest first, each with its pose in
+        the last one's frame; `place`: the last one's descriptor, if computed already). One scan is `predict`."""
+        newest_T_scans = np.asarray(newest_T_scans, np.float64)
+        if newest_T_scans.shape != (len(clouds), 4, 4):
+            raise AprError(f"expected one 4x4 pose per scan of the window ({len(clouds)}), got an array of shape "
+                           f"{newest_T_scans.shape}")
+        if len(clouds) == 1:
+            return self.predict(clouds[0], place)
+        if self.window is None:
+            raise AprError("this pose model takes one scan: it was trained without a window of earlier scans "
+                           "(lidarplace train-pose --window)")
+        if len(clouds) > self.window.scans:
+            raise AprError(f"a window of {len(clouds)} scans; this pose model takes at most {self.window.scans} "
+                           f"(the newest and earlier ones about {self.window.spacing_m:g} m of path apart)")
+        inputs = self._prepared(clouds)
+        clouds = [np.asarray(c) for c in clouds]
+        places = place_descriptors(clouds if place is None else clouds[:-1], self.config)
+        if places is not None and place is not None:
+            places = np.concatenate([places, np.asarray(place, np.float32)[None]])
+        prediction = self.window_correspondences(inputs, places, newest_T_scans)
+        return prediction.poses[0], float(self.pose_confidence(prediction, self.window.confidence)[0])
 
 
 def inlier_features(prediction: SceneCoordinatePrediction) -> np.ndarray:

@@ -22,7 +22,7 @@ from lidarplace.index.localise import database_encoder
 from lidarplace.index.place_scans import keep_place_scans
 from lidarplace.index.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
-from lidarplace.scans.poses import pose_errors
+from lidarplace.scans.poses import pose_errors, write_kitti_poses
 from lidarplace.scans.sequence import open_sequence, write_sequence
 from lidarplace.scans.synthetic import simulate
 
@@ -119,7 +119,23 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     assert answer["confidence"] == pytest.approx(max(verified), abs=1e-4)
     assert np.array(answer["apr"]["pose"]).shape == (4, 4) and 0 <= answer["apr"]["confidence"] <= 1
     assert answer["apr"]["calibrated"] and answer["apr"]["method"] == "scene-coordinates"
+    assert answer["apr"]["scans"] == 1
     assert json.loads((tmp_path / "apr" / "scr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
+
+    write_kitti_poses(tmp_path / "odometry.txt", query.poses[[0, 2, 4]])
+    window = ["--earlier", str(query.frames[0]), "--earlier", str(query.frames[2])]
+    result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--top", "3",
+                                 "--pose-model", str(tmp_path / "apr"), *window, "--odometry",
+                                 str(tmp_path / "odometry.txt")])
+    assert result.exit_code == 0, result.output
+    windowed = json.loads(result.output)["apr"]
+    assert windowed["scans"] == 3 and windowed["calibrated"] and windowed["pose"] != answer["apr"]["pose"]
+    for wrong, expected in ((window, "need their poses"), (["--odometry", str(tmp_path / "odometry.txt")],
+                                                           "pass those too"),
+                            ([*window[:2], "--odometry", str(tmp_path / "odometry.txt")], "(2, newest last)")):
+        result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--pose-model",
+                                     str(tmp_path / "apr"), *wrong])
+        assert result.exit_code == 2 and expected in result.output, result.output
 
 
 def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
@@ -181,3 +197,17 @@ def test_evaluate_pose_reports_verified_errors(world, tmp_path):
     result = runner.invoke(app, ["evaluate-pose", "--db", str(root / "db"), "--sequence", str(root / "sim" / "01"),
                                  "--out", str(tmp_path / "x"), "--top", "1", "--verify-top", "2"])
     assert result.exit_code == 2 and "--verify-top 2 exceeds --top 1" in result.output
+
+
+def test_lidar_odometry_follows_the_drive_from_its_own_scans(world):
+    from lidarplace.index.odometry import lidar_odometry
+
+    root, _ = world
+    drive = open_sequence(root / "sim" / "01")
+    steps = []
+    odometry = lidar_odometry(drive, progress=lambda done, total: steps.append((done, total)))
+    truth = np.linalg.inv(drive.poses[0]) @ drive.poses
+    position, rotation = pose_errors(odometry, truth)
+    assert np.allclose(odometry[0], np.eye(4)) and steps[-1] == (len(drive) - 1, len(drive) - 1)
+    path = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum()
+    assert path > 20 and position.max() < 0.01 * path and np.degrees(rotation.max()) < 1.0, (path, position.max())

@@ -8,6 +8,7 @@ from test_apr import _cloud, _map, _pose
 
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.scene_coordinates import (
+    ScanWindow,
     SceneCoordinateNet,
     ScrConfig,
     WorldCells,
@@ -15,6 +16,8 @@ from lidarplace.models.scene_coordinates import (
     grid_input,
     key_point_contrastive_loss,
     solve_pose,
+    travelled,
+    window_frames,
 )
 from lidarplace.scans.preprocess import transform_points
 from lidarplace.training.pose_models import attach_to_database, database_pose_model, load_pose_model
@@ -149,6 +152,12 @@ def test_train_keeps_the_best_epoch_resumes_saves_loads_and_attaches(tmp_path):
         train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
             epochs=3, batch_size=3, views=2, cells_per_scan=16, model=TINY), tmp_path / "val", cache)
 
+    assert model.window == loaded.window and model.window.scans == 5 and model.window.confidence.calibrated
+    assert model.info["window_confidence_fitted_on"]["frames"] == 6
+    window_pose, window_confidence = loaded.predict_window(clouds[:3], np.linalg.inv(_pose(4.0, 1.0, 0.2)) @ np.stack(
+        [_pose(0.0, 0.0, 0.0), _pose(2.0, 0.5, 0.1), _pose(4.0, 1.0, 0.2)]))
+    assert window_pose.shape == (4, 4) and 0.0 <= window_confidence <= 1.0
+
     attach_to_database(tmp_path / "scr", tmp_path / "db")
     assert database_pose_model(tmp_path / "db").method == "scene-coordinates"
     meta = json.loads((tmp_path / "scr" / META).read_text())
@@ -219,3 +228,73 @@ def test_train_pose_command_trains_with_kp_cl(tmp_path):
     meta = json.loads((tmp_path / "scr" / META).read_text())
     assert meta["training"]["options"]["contrastive_weight"] == 2.0 and meta["config"]["contrastive_dim"] == 128
     assert np.isfinite(meta["training"]["history"][0]["loss"])
+
+
+def test_a_window_takes_the_last_frame_at_least_each_spacing_back_along_the_path():
+    poses = np.stack([_pose(float(x), 0.0, 0.0) for x in range(101)])
+    path = travelled(poses)
+    assert path[-1] == 100.0
+    window = ScanWindow(5, 15.0)
+    assert window_frames(path, 60, window) == [0, 15, 30, 45, 60]
+    assert window_frames(path, 20, window) == [5, 20] and window_frames(path, 0, window) == [0]
+    assert window_frames(path, 100, ScanWindow(3, 14.5)) == [71, 85, 100]
+    with pytest.raises(AprError, match="at least 2 scans"):
+        ScanWindow(1, 15.0)
+    with pytest.raises(AprError, match="positive spacing"):
+        ScanWindow(3, 0.0)
+
+
+class _KnownCorrespondences:
+    """The correspondences a network would give, fixed: for the window's maths alone."""
+
+    def __init__(self, per_scan):
+        self.per_scan = iter(per_scan)
+
+    def __call__(self, image, place, centroids, counts):
+        source, world = next(self.per_scan)
+        return source, world, np.ones(len(source)), len(source)
+
+
+def test_a_window_solves_the_newest_scan_from_all_its_scans_correspondences(tmp_path):
+    _map(tmp_path / "map", 4)
+    model = train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
+        epochs=1, batch_size=4, views=1, cells_per_scan=8, model=TINY), cache_dir=tmp_path / "cache")
+    rng = np.random.default_rng(3)
+    truth = [_pose(0.0, 0.0, 0.0), _pose(15.0, 2.0, 0.4)]  # world_T_sensor of an earlier scan and the newest
+    alias = _pose(-40.0, 30.0, 2.5)  # where the newest scan's own cells mostly point
+
+    def cells(pose, right, wrong):
+        source = rng.uniform(-30, 30, (right + wrong, 3))
+        world = source @ pose[:3, :3].T + pose[:3, 3]
+        world[right:] = source[right:] @ alias[:3, :3].T + alias[:3, 3]
+        return source, world
+
+    earlier, newest = cells(truth[0], 60, 0), cells(truth[1], 20, 40)
+    inputs = [(None, None, None)] * 2
+    model.scan_correspondences = _KnownCorrespondences([newest])
+    alone = model.window_correspondences(inputs[:1], None, np.eye(4)[None])
+    assert np.linalg.norm(alone.poses[0][:2, 3] - alias[:2, 3]) < 0.1  # one scan: the alias has the most cells
+    model.scan_correspondences = _KnownCorrespondences([earlier, newest])
+    together = model.window_correspondences(inputs, None, np.linalg.inv(truth[1]) @ np.stack(truth))
+    assert np.allclose(together.poses[0], truth[1], atol=1e-6) and together.inliers[0] == 80
+    assert together.cells[0] == 120
+
+
+def test_windows_are_refused_where_the_model_has_none_or_the_poses_do_not_fit(tmp_path):
+    clouds, _ = _map(tmp_path / "map", 4)
+    model = train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
+        epochs=1, batch_size=4, views=1, cells_per_scan=8, window_scans=3, model=TINY), cache_dir=tmp_path / "cache")
+    assert model.window == ScanWindow(3, 15.0) and not model.window.confidence.calibrated  # no validation session
+    three = np.repeat(np.eye(4)[None], 3, axis=0)
+    with pytest.raises(AprError, match="at most 3"):
+        model.predict_window(clouds[:4], np.repeat(np.eye(4)[None], 4, axis=0))
+    with pytest.raises(AprError, match="one 4x4 pose per scan"):
+        model.predict_window(clouds[:3], three[:2])
+    assert np.allclose(model.predict_window(clouds[:1], three[:1])[0], model.predict(clouds[0])[0])
+    unwindowed = train_scene_coordinates([tmp_path / "map"], tmp_path / "one", ScrTrainingConfig(
+        epochs=1, batch_size=4, views=1, cells_per_scan=8, window_scans=0, model=TINY), cache_dir=tmp_path / "cache")
+    assert load_pose_model(tmp_path / "one").window is None
+    with pytest.raises(AprError, match="takes one scan"):
+        unwindowed.predict_window(clouds[:2], three[:2])
+    with pytest.raises(AprError, match="at least 2 scans"):
+        ScrTrainingConfig(window_scans=1).check()

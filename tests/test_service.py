@@ -429,6 +429,9 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
 
     body = (real_data / "kitti00/000094.bin").read_bytes()
     assert filled.post("/v1/databases/k/query", content=body).json()["pose_estimates"]["apr"] is None
+    assert_error(filled.post("/v1/databases/k/query", files=[("earlier", ("a.bin", body[:16])), ("scan", ("q", body))],
+                             data={"odometry": json.dumps([list(np.eye(4)[:3].ravel())] * 2)}),
+                 422, "invalid_request", "has no pose model")
     frames = [94, 95, 198, 199]
     poses = np.repeat(np.eye(4)[None], 4, axis=0)
     poses[:, 0, 3] = frames
@@ -449,6 +452,34 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     assert np.allclose(np.asarray(apr["pose"])[:3, :3] @ np.asarray(apr["pose"])[:3, :3].T, np.eye(3), atol=1e-5)
     assert result["timings_ms"]["apr"] > 0 and result["pose_estimates"]["verified"] is None
     assert POSE_MODEL_FOLDER == DATABASE_FOLDER
+
+    # a window: the query scan with earlier scans of the drive and the odometry of all three (fewer points each,
+    # to stay within the test's body limit)
+    earlier = [read_scan(real_data / f"kitti00/{f:06d}.bin").points[::4].tobytes() for f in (95, 198)]
+    query = read_scan(real_data / "kitti00/000094.bin").points[::2].tobytes()
+    odometry = [list(np.eye(4)[:3].ravel() + [0, 0, 0, x, 0, 0, 0, 0, 0, 0, 0, 0]) for x in (-30.0, -15.0, 0.0)]
+    files = [("earlier", ("a.bin", earlier[0])), ("earlier", ("b.bin", earlier[1])), ("scan", ("q.bin", query))]
+    windowed = filled.post("/v1/databases/k/query", files=files, data={"odometry": json.dumps(odometry)})
+    assert windowed.status_code == 200, windowed.text
+    window_apr = windowed.json()["pose_estimates"]["apr"]
+    assert window_apr["method"] == "scene-coordinates, window of 3 scans, uncalibrated"
+    alone = filled.post("/v1/databases/k/query", files=[("scan", ("q.bin", query))]).json()
+    assert alone["matches"] == windowed.json()["matches"]  # the places are the query scan's
+    assert alone["pose_estimates"]["apr"] == filled.post("/v1/databases/k/query", content=query).json()[
+        "pose_estimates"]["apr"] != window_apr
+    for wrong, expected in (({}, "need their poses"), ({"odometry": json.dumps(odometry[:2])}, "3 poses"),
+                            ({"odometry": "[[1, 2]"}, "JSON list"),
+                            ({"odometry": json.dumps([[2.0] + row[1:] for row in odometry])}, "not orthonormal"),
+                            ({"odometry": json.dumps(odometry), "heading": "1"}, "unknown parts")):
+        assert_error(filled.post("/v1/databases/k/query", files=files, data=wrong), 422, "invalid_request", expected)
+    too_many = [("earlier", (f"{i}.bin", earlier[0][:16])) for i in range(5)] + [("scan", ("q.bin", query))]
+    assert_error(filled.post("/v1/databases/k/query", files=too_many, data={"odometry": json.dumps(odometry * 2)}),
+                 422, "invalid_request", "takes at most 5")
+    assert_error(filled.post("/v1/databases/k/query", files=files[:2], data={"odometry": json.dumps(odometry[:2])}),
+                 400, "malformed_scan", "one file part named 'scan'")
+    assert_error(filled.post("/v1/databases/k/query", files=[("earlier", ("a.bin", b"")), files[2]],
+                             data={"odometry": json.dumps(odometry[1:])}),
+                 400, "malformed_scan", "earlier a.bin: empty")
 
     (filled.data / "databases/k/.pose_model.new").mkdir()  # left by an attachment that a crash interrupted
     replacing = threading.Thread(target=lambda: [attach_to_database(tmp_path / "scr", filled.data / "databases/k")

@@ -14,7 +14,8 @@ Each epoch is one pass over the cached views in random order at a learning rate 
 the epochs; each step trains on `cells_per_scan` occupied cells of every scan in the batch. After each epoch the
 pose of every validation frame is solved; the best epoch by median position (m) plus orientation (deg) error is
 kept. `train_state.pt` holds what resuming needs, written after every epoch. At the end the confidence is fitted
-on the validation session.
+on the validation session, and with `window_scans` so is the confidence of a window of that many scans
+(`ScanWindow`; the session's poses stand for its odometry); a rerun of a finished training only refits them.
 
 Checkpoint folder: `model.safetensors` and `scr.json` (config, classes, map box, confidence, training record);
 `validation.png` plots the validation errors per epoch.
@@ -40,7 +41,9 @@ from safetensors.torch import save as save_tensors
 from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.scene_coordinates import (
+    ScanWindow,
     SceneCoordinateNet,
+    SceneCoordinatePrediction,
     SceneCoordinateRegressor,
     ScrConfig,
     WorldCells,
@@ -50,6 +53,8 @@ from lidarplace.models.scene_coordinates import (
     inlier_features,
     key_point_contrastive_loss,
     offset_targets,
+    travelled,
+    window_frames,
 )
 from lidarplace.scans.io import write_atomic
 from lidarplace.scans.poses import pose_errors
@@ -80,6 +85,8 @@ class ScrTrainingConfig:
     contrastive_temperature: float = 0.15
     max_minutes: float = 0.0  # stop after the first epoch that ends past this wall time (0: no limit)
     device: str = "cpu"
+    window_scans: int = 5  # >= 2: also fit a window of that many scans (`ScanWindow`) after training; 0: none
+    window_spacing_m: float = 15.0
     model: ScrConfig = ScrConfig()
 
     def check(self) -> None:
@@ -92,6 +99,8 @@ class ScrTrainingConfig:
                            "dropout in [0, 1)")
         if self.max_minutes < 0:
             raise AprError("max_minutes must be at least 0")
+        if self.window_scans:
+            ScanWindow(self.window_scans, self.window_spacing_m)
         if self.contrastive_weight < 0 or (self.contrastive_weight > 0) != (self.model.contrastive_dim > 0):
             raise AprError("KP-CL needs both contrastive_weight > 0 and model.contrastive_dim > 0 (or neither)")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -188,7 +197,8 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
 
 def _record(config: ScrTrainingConfig) -> dict:
     record = json.loads(json.dumps(asdict(config)))
-    for budget in ("epochs", "max_minutes", "device"):  # a resumed run may change these
+    # a resumed run may change these; the window is fitted after training
+    for budget in ("epochs", "max_minutes", "device", "window_scans", "window_spacing_m"):
         record.pop(budget)
     return record
 
@@ -202,6 +212,27 @@ def _labels(prepared: PreparedScans, classes: WorldCells, config: ScrConfig) -> 
 def _solve(regressor: SceneCoordinateRegressor, prepared: PreparedScans):
     return regressor.correspondences(prepared.images.astype(np.float32), prepared.places, prepared.centroids,
                                      prepared.counts)
+
+
+def solve_windows(regressor: SceneCoordinateRegressor, prepared: PreparedScans, window: ScanWindow,
+                  odometry: np.ndarray) -> SceneCoordinatePrediction:
+    """The pose of every frame of a session prepared as driven, each from its window (`window_frames` along the
+    path of `odometry`, the frames' (N, 4, 4) poses in any one frame, which also bring them together)."""
+    path_m, predictions = travelled(odometry), []
+    for frame in range(len(prepared.images)):
+        chosen = window_frames(path_m, frame, window)
+        inputs = [(prepared.images[i].astype(np.float32), prepared.centroids[i], prepared.counts[i]) for i in chosen]
+        newest_T_scans = np.linalg.inv(odometry[frame]) @ odometry[chosen]
+        predictions.append(regressor.window_correspondences(
+            inputs, None if prepared.places is None else prepared.places[chosen], newest_T_scans))
+    return SceneCoordinatePrediction(*(np.concatenate([getattr(p, name) for p in predictions])
+                                       for name in ("poses", "inliers", "cells")))
+
+
+def _fitted_confidence(prediction: SceneCoordinatePrediction, truth: np.ndarray):
+    position, rotation = pose_errors(prediction.poses, truth)
+    right = (position <= 2.0) & (np.degrees(rotation) <= 5.0)
+    return logistic_confidence(inlier_features(prediction), right), {"frames": len(right), "within": int(right.sum())}
 
 
 def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | os.PathLike,
@@ -291,17 +322,20 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
         if checked is not None:
             plot_validation(history, out / PLOT, "scene-coordinate pose: validation errors per epoch")
     net.load_state_dict(load_tensors((out / WEIGHTS).read_bytes()))
-    fitted_on = None
+    fitted_on = window_fitted_on = None
     if checked is not None:
-        prediction = _solve(regressor, checked)
-        position, rotation = pose_errors(prediction.poses, checked.poses)
-        right = (position <= 2.0) & (np.degrees(rotation) <= 5.0)
-        regressor.confidence = logistic_confidence(inlier_features(prediction), right)
-        fitted_on = {"frames": len(right), "within": int(right.sum())}
+        regressor.confidence, fitted_on = _fitted_confidence(_solve(regressor, checked), checked.poses)
+    if config.window_scans:
+        regressor.window = ScanWindow(config.window_scans, config.window_spacing_m)
+        if checked is not None:  # the validation session's poses stand for its odometry
+            confidence, window_fitted_on = _fitted_confidence(
+                solve_windows(regressor, checked, regressor.window, checked.poses), checked.poses)
+            regressor.window = replace(regressor.window, confidence=confidence)
     regressor.info = {"sequences": [str(p) for p in sequence_paths], "validation": None if validation is None
                       else str(validation), "views": len(views.images), "classes": len(classes.keys),
                       "epochs": epoch, "best_epoch": best["epoch"], "steps_per_epoch": steps_per_epoch,
                       "seconds": sum(row["seconds"] for row in history), "confidence_fitted_on": fitted_on,
+                      "window_confidence_fitted_on": window_fitted_on,
                       "options": _record(config), "best_validation": history[best["epoch"] - 1].get("validation"),
                       "history": history}
     regressor.net.eval()
@@ -313,6 +347,7 @@ def save_meta(regressor: SceneCoordinateRegressor, out: Path) -> None:
     meta = {"format": FORMAT, "method": regressor.method, "config": regressor.config.as_dict(),
             "classes": asdict(regressor.classes), "normalisation": asdict(regressor.normalisation),
             "confidence": asdict(regressor.confidence), "place_encoder_hash": regressor.place_hash,
+            "window": None if regressor.window is None else asdict(regressor.window),
             "training": regressor.info}
     write_atomic(out / META, json.dumps(meta, indent=2).encode())
 
@@ -330,12 +365,19 @@ def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegresso
         cells = meta["classes"]
         classes = WorldCells(tuple(cells["origin"]), cells["size"], cells["columns"], tuple(cells["keys"]))
         normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
-        confidence = ConfidenceModel(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
-                                     meta["confidence"]["orientation_deg"])
+        confidence = _confidence_model(meta["confidence"])
+        window = meta.get("window")
+        if window is not None:
+            window = ScanWindow(window["scans"], window["spacing_m"], _confidence_model(window["confidence"]))
     except (OSError, json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
         raise AprError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
-    regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence)
+    regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence,
+                                         window)
     if regressor.place_hash != meta.get("place_encoder_hash"):
         raise AprError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} encoder "
                        "(its weights changed since); retrain it with `lidarplace train-pose`")
     return regressor
+
+
+def _confidence_model(fields: dict) -> ConfidenceModel:
+    return ConfidenceModel(tuple(fields["coefficients"]), fields["position_m"], fields["orientation_deg"])

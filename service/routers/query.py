@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from dataclasses import dataclass
 
 import faiss
 import numpy as np
@@ -11,10 +13,11 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from lidarplace.index import DatabaseError, PlaceFilter
-from lidarplace.index.localise import locate
+from lidarplace.index.localise import locate, window_poses
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.verify import VerificationError
 from lidarplace.models.apr_config import AprError
+from lidarplace.scans.poses import from_rows
 from lidarplace.service.auth import require_read
 from lidarplace.service.errors import Conflict, MalformedScan, Unprocessable
 from lidarplace.service.routers.common import databases_of, pose_list, settings_of
@@ -23,12 +26,20 @@ from lidarplace.service.scans import decode_body, scan_format
 from lidarplace.service.schemas import Match, PoseEstimate, PoseEstimates, QueryResult, Verification
 
 MAX_PREVIEW = 20_000
+MAX_WINDOW_SCANS = 16  # files of a multipart query: the query scan and earlier ones
 
 router = APIRouter(prefix="/v1/databases/{name}", tags=["query"])
 DEFAULT_VERIFY_TOP = 1  # registration takes about a second a candidate on 2 busy cores
-QUERY_BODY = {"requestBody": {"description": "One scan.", "required": True,
-                              "content": {"application/octet-stream": SCAN_BODY["requestBody"]["content"][
-                                  "application/octet-stream"]}}}
+QUERY_BODY = {"requestBody": {
+    "description": "One scan; or, for a pose model with a window, a multipart body of the scan, earlier scans of the "
+                   "same drive (oldest first) and their odometry.", "required": True,
+    "content": {"application/octet-stream": SCAN_BODY["requestBody"]["content"]["application/octet-stream"],
+                "multipart/form-data": {"schema": {"type": "object", "required": ["scan"], "properties": {
+                    "scan": {"type": "string", "format": "binary", "description": "The query scan."},
+                    "earlier": {"type": "array", "items": {"type": "string", "format": "binary"},
+                                "description": "Earlier scans of the drive, oldest first."},
+                    "odometry": {"type": "string", "description": "JSON: one pose per scan (earlier ones first, "
+                                 "the query's last) in any one frame, each 4x4 or the 12 values of a KITTI line."}}}}}}}
 
 
 def place_filter(sessions, time_from, time_to, near_x, near_y, radius) -> PlaceFilter | None:
@@ -66,16 +77,72 @@ async def query(
         raise Unprocessable(f"top_n is {top_n}; at most {settings.max_top_n} (setting max_top_n)")
     where = place_filter(session, time_from, time_to, near_x, near_y, radius)
     databases = databases_of(request)
+    content_type = request.headers.get("content-type") or ""
     # the body first, so that no answer (a 404 among them) leaves part of a request unread on the connection
-    body = await request.body()
+    if content_type.startswith("multipart/form-data"):
+        window = await _window_parts(request, format)
+    else:
+        window = ScanWindowParts([(await request.body(), scan_format(format, content_type), "query scan")], None)
     with databases.reading(name) as database:
         batcher = databases.batcher(database)
-        chosen = scan_format(format, request.headers.get("content-type"))
         if verify_top is None:
             verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
         pose_model = databases.pose_model(name, database)
-        return await run_in_threadpool(_answer, name, database, batcher, body, chosen, settings, top_n, where,
+        if len(window.scans) > 1:
+            _check_window(name, pose_model, len(window.scans))
+        return await run_in_threadpool(_answer, name, database, batcher, window, settings, top_n, where,
                                        min(verify_top, top_n), pose_model, preview)
+
+
+@dataclass
+class ScanWindowParts:
+    scans: list[tuple[bytes, str | None, str]]  # (bytes, format or None, name) of each scan, the query's last
+    odometry: np.ndarray | None  # (K, 4, 4) where earlier scans came
+
+
+async def _window_parts(request: Request, format: str | None) -> ScanWindowParts:
+    """A multipart query: the scan (part `scan`), earlier scans of the same drive (parts `earlier`, oldest first)
+    and `odometry` (JSON: one pose per scan, the earlier ones first, each 4x4 or the 12 values of a KITTI line)."""
+    try:
+        form = await request.form(max_files=MAX_WINDOW_SCANS, max_fields=4)
+    except Exception as error:  # python-multipart's own errors, e.g. too many parts
+        raise MalformedScan(f"unreadable multipart body ({error}); expected parts scan, earlier (repeatable) and "
+                            f"odometry, at most {MAX_WINDOW_SCANS} scans") from None
+    unknown = set(form.keys()) - {"scan", "earlier", "odometry"}
+    if unknown:
+        raise Unprocessable(f"unknown parts {sorted(unknown)}; expected scan, earlier (repeatable) and odometry")
+    files = [(key, part) for wanted in ("earlier", "scan") for key, part in form.multi_items() if key == wanted]
+    if len(form.getlist("scan")) != 1 or any(isinstance(part, str) for _, part in files):
+        raise MalformedScan("a multipart query takes one file part named 'scan' and files named 'earlier'")
+    scans = [(await part.read(), scan_format(format, part.content_type), f"{key} {part.filename or ''}".strip())
+             for key, part in files]
+    odometry = form.get("odometry")
+    if len(scans) > 1:
+        if odometry is None:
+            raise Unprocessable("earlier scans need their poses: a part 'odometry', one pose per scan (earlier ones "
+                                "first, the query's last) in any one frame")
+        try:
+            odometry = np.asarray(json.loads(odometry), np.float64)
+            if odometry.shape[1:] == (12,):  # KITTI lines
+                odometry = from_rows(odometry)
+            window_poses(odometry, len(scans))  # refuses what is not one rigid pose per scan
+        except (ValueError, TypeError, AprError) as error:
+            raise Unprocessable(f"odometry: {error}; expected a JSON list of {len(scans)} poses (4x4 or 12 values)") \
+                from None
+    return ScanWindowParts(scans, odometry if len(scans) > 1 else None)
+
+
+def _check_window(name: str, pose_model, scans: int) -> None:
+    window = getattr(pose_model, "window", None)
+    if pose_model is None:
+        raise Unprocessable(f"database {name!r} has no pose model: earlier scans are for one with a window; send the "
+                            "query scan alone")
+    if window is None:
+        raise Unprocessable(f"database {name!r}'s pose model takes one scan (it has no window: lidarplace train-pose "
+                            "--window); send the query scan alone")
+    if scans > window.scans:
+        raise Unprocessable(f"{scans} scans sent; database {name!r}'s pose model takes at most {window.scans} (the "
+                            f"query and earlier ones about {window.spacing_m:g} m of path apart)")
 
 
 def _verified(located) -> PoseEstimate | None:
@@ -92,8 +159,10 @@ def _verified(located) -> PoseEstimate | None:
 def _apr(located) -> PoseEstimate | None:
     if located.apr_pose is None:
         return None
+    window = f", window of {located.apr_scans} scans" if located.apr_scans > 1 else ""
     return PoseEstimate(pose=pose_list(located.apr_pose), confidence=located.apr_confidence,
-                        method=f"{located.apr_method}, {'calibrated' if located.apr_calibrated else 'uncalibrated'}")
+                        method=f"{located.apr_method}{window}, "
+                               f"{'calibrated' if located.apr_calibrated else 'uncalibrated'}")
 
 
 def _verification(candidate) -> Verification | None:
@@ -104,7 +173,7 @@ def _verification(candidate) -> Verification | None:
                         inlier_rmse_m=registration.inlier_rmse, world_T_query=pose_list(candidate.world_T_query))
 
 
-def _answer(name, database, batcher, body, chosen, settings, top_n, where, verify_top, pose_model,
+def _answer(name, database, batcher, window: ScanWindowParts, settings, top_n, where, verify_top, pose_model,
             preview) -> QueryResult:
     faiss.omp_set_num_threads(settings.search_threads)  # OpenMP's thread count is per calling thread
     clock = [time.perf_counter()]
@@ -114,7 +183,7 @@ def _answer(name, database, batcher, body, chosen, settings, top_n, where, verif
         return 1e3 * (clock[-1] - clock[-2])
 
     timings = {}
-    scan = decode_body(body, chosen, settings.max_points, "query scan")
+    *earlier, scan = [decode_body(data, chosen, settings.max_points, source) for data, chosen, source in window.scans]
     timings["decode"] = lap()
     points = np.ascontiguousarray(scan.points)  # finite float32 already; encoders crop and voxelise themselves
     timings["preprocess"] = lap()
@@ -123,7 +192,8 @@ def _answer(name, database, batcher, body, chosen, settings, top_n, where, verif
     if verify_top or pose_model is not None:
         try:
             located = locate(database, batcher.encoder, points, k=top_n, verify_top=verify_top, where=where,
-                             pose_model=pose_model, description=description)
+                             pose_model=pose_model, description=description, earlier=[s.points for s in earlier],
+                             odometry=window.odometry)
         except (DatabaseError, VerificationError) as error:
             raise Conflict(f"cannot verify the top places of database {name!r}: {error}; pass verify_top=0 "
                            "for places without a pose") from None
