@@ -2,8 +2,9 @@
 range-image branches fused by bidirectional cross-attention and a gating unit).
 
 - point branch: PointNet++ set abstraction (farthest-point sampling, ball query, shared MLP, max-pool per
-  group; a last level without a radius applies its MLP to each point of the level before, as Table 2's SA3)
-  and attention feature learning, F_L = Transformer(sigmoid(W2 ReLU(W1 F)) F) (eq. 1);
+  group; a last level without a radius applies its MLP to each point of the level before, as Table 2's SA3),
+  or RandLALoc's backbone (`point_backbone="randla"`, `lidarplace.models.randla`), and attention feature
+  learning, F_L = Transformer(sigmoid(W2 ReLU(W1 F)) F) (eq. 1);
 - range-image branch: a ResNet on the spherical range image (`lidarplace.scans.projections`), its last
   feature map flattened into tokens, and a linear layer aligning them to the point feature size;
 - fusion: bidirectional cross-attention, point tokens attending to range tokens and range tokens to point
@@ -40,6 +41,7 @@ from scipy.spatial.transform import Rotation
 from torch import nn
 
 from lidarplace.models.apr_config import AprConfig, AprError
+from lidarplace.models.randla import RandLALevel, randla_groups
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import crop_range, farthest_point_indices, random_sample, voxel_downsample
 from lidarplace.scans.projections import range_image
@@ -50,6 +52,8 @@ from lidarplace.scans.sensors import get_sensor
 def sample_points(points: np.ndarray, config: AprConfig, seed: int = 0) -> np.ndarray:
     """The cloud the point branch sees: (points, 3) metres, farthest-point sampled after voxelising."""
     cloud = points[:, :3] if config.sample_voxel == 0 else voxel_downsample(points[:, :3], config.sample_voxel)
+    if config.point_backbone == "randla":  # RandLALoc samples at random
+        return random_sample(cloud, config.points, seed).astype(np.float32)
     chosen = farthest_point_indices(cloud, config.points, seed)
     return cloud[np.resize(chosen, config.points)].astype(np.float32)
 
@@ -95,7 +99,10 @@ Groups = list[tuple[np.ndarray, np.ndarray | None]]
 def sample_groups(xyz: np.ndarray, config: AprConfig, seed: int = 0) -> Groups:
     """Per set-abstraction level, the indices of its centres among the points of the level before (S,) and of
     each centre's neighbours among them (S, K): the K nearest within the radius, the nearest repeated where fewer
-    lie within it; None for a level without a radius. Invariant to rigid motions of `xyz` (metres)."""
+    lie within it; None for a level without a radius. Invariant to rigid motions of `xyz` (metres). For the
+    RandLA backbone, `lidarplace.models.randla.randla_groups`."""
+    if config.point_backbone == "randla":
+        return randla_groups(xyz, config.randla_levels, seed)
     groups, points = [], np.asarray(xyz, np.float64) / config.point_scale
     for centres, radius, neighbours, _ in config.set_abstraction:
         if radius is None:
@@ -294,9 +301,14 @@ class AprNet(nn.Module):
         super().__init__()
         self.config = config
         levels, channels = [], 0
-        for _, radius, _, widths in config.set_abstraction:
-            levels.append(SetAbstraction(radius, channels, widths))
-            channels = widths[-1]
+        if config.point_backbone == "randla":
+            for _, width, _ in config.randla_levels:
+                levels.append(RandLALevel(channels, width))
+                channels = width
+        else:
+            for _, radius, _, widths in config.set_abstraction:
+                levels.append(SetAbstraction(radius, channels, widths))
+                channels = widths[-1]
         self.levels = nn.ModuleList(levels)
         dim = config.feature_dim
         self.point_attention = AttentionFeatures(channels, dim, config.attention_heads)

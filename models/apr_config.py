@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, replace
 
 from lidarplace.scans.sensors import get_sensor
 
+BACKBONES = ("pointnet++", "randla")
+
 
 class AprError(ValueError):
     """A bad APR configuration or input; the message says what was expected."""
@@ -21,6 +23,10 @@ class AprConfig:
     # MLP runs on each point of the level before (as many centres as it has), its coordinates beside its features
     set_abstraction: tuple = ((256, 0.025, 16, (32, 32, 64)), (64, 0.05, 16, (64, 64, 128)),
                               (64, None, None, (128, 256)))
+    # "pointnet++" (APR-BiCA's, `set_abstraction`) or "randla" (RandLALoc's: random sampling, LocSE, attentive
+    # pooling, dilated residual blocks; `randla_levels` of (neighbours, width, decimation); `lidarplace.models.randla`)
+    point_backbone: str = "pointnet++"
+    randla_levels: tuple = ((16, 32, 4), (16, 128, 4))
     feature_dim: int = 128
     attention_heads: int = 4  # the transformer of eq. 1
     cross_attention_heads: int = 4  # eqs. 4-7
@@ -77,6 +83,16 @@ class AprConfig:
             previous = centres
         if not levels:
             raise AprError("set_abstraction needs at least one level")
+        if self.point_backbone not in BACKBONES:
+            raise AprError(f"unknown point_backbone {self.point_backbone!r}; expected one of {', '.join(BACKBONES)}")
+        try:
+            randla = tuple((int(k), int(w), int(d)) for k, w, d in self.randla_levels)
+        except (TypeError, ValueError):
+            raise AprError(f"randla_levels are (neighbours, width, decimation) each, got {self.randla_levels}") \
+                from None
+        if not randla or min(min(level) for level in randla) < 1:
+            raise AprError(f"randla_levels need at least one level of positive (neighbours, width, decimation), got "
+                           f"{self.randla_levels}")
         if (self.spatial_cells == 0) != (self.yaw_bins == 0) or min(self.spatial_cells, self.yaw_bins) < 0 \
                 or 0 < self.spatial_cells < 2 or 0 < self.yaw_bins < 2:
             raise AprError(f"spatial_cells and yaw_bins are both 0 (off) or both at least 2, got "
@@ -96,8 +112,14 @@ class AprConfig:
                            "head_dropout in [0, 1)")
         get_sensor(self.sensor)  # an unknown profile is refused here, with the names it could be
         object.__setattr__(self, "set_abstraction", tuple(levels))
+        object.__setattr__(self, "randla_levels", randla)
         object.__setattr__(self, "range_channels", tuple(int(c) for c in self.range_channels))
         object.__setattr__(self, "range_blocks", tuple(int(c) for c in self.range_blocks))
+
+    @property
+    def point_levels(self) -> int:
+        """Levels of the point backbone, each one (centres, neighbours) of `sample_groups`."""
+        return len(self.randla_levels if self.point_backbone == "randla" else self.set_abstraction)
 
     def as_dict(self) -> dict:
         return asdict(self)

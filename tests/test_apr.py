@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -129,13 +130,38 @@ def test_presets_hold_the_papers_sizes():
         AprConfig(points=128, set_abstraction=((32, 0.1, 8, (8,)), (16, None, None, (8,))))
 
 
-def test_model_shapes_and_one_batch_is_learnt():
+TINY_RANDLA = replace(TINY, point_backbone="randla", randla_levels=((8, 16, 4), (8, 32, 4)))
+
+
+def test_randla_groups_keep_a_random_share_with_each_points_nearest_and_do_not_move_with_the_sensor():
+    cloud = _cloud(5, 500)[:, :3]
+    groups = sample_groups(cloud, TINY_RANDLA, seed=3)
+    (kept, nearest), (kept2, nearest2) = groups
+    assert kept.shape == (125,) and len(set(kept.tolist())) == 125 and nearest.shape == (500, 8)
+    assert kept2.shape == (31,) and nearest2.shape == (125, 8)
+    assert np.array_equal(nearest[:, 0], np.arange(500))  # each point is its own nearest
+    distance = np.linalg.norm(cloud[nearest] - cloud[:, None], axis=2)
+    assert np.all(distance[:, -1:] >= distance[:, :-1] - 1e-9)
+    farther = np.sort(np.linalg.norm(cloud[None] - cloud[:, None], axis=2), axis=1)[:, 8]
+    assert np.all(distance[:, -1] <= farther + 1e-9)  # none nearer was left out
+    moved = transform_points(cloud, _pose(30.0, -7.0, 2.1))
+    for (k1, n1), (k2, n2) in zip(groups, sample_groups(moved, TINY_RANDLA, seed=3), strict=True):
+        assert np.array_equal(k1, k2) and np.array_equal(np.sort(n1), np.sort(n2))
+    assert not np.array_equal(kept, sample_groups(cloud, TINY_RANDLA, seed=4)[0][0])
+    with pytest.raises(AprError, match="point_backbone"):
+        AprConfig(point_backbone="dgcnn")
+    with pytest.raises(AprError, match="randla_levels"):
+        AprConfig(randla_levels=((16, 0, 4),))
+
+
+@pytest.mark.parametrize("config", [TINY, TINY_RANDLA], ids=["pointnet++", "randla"])
+def test_model_shapes_and_one_batch_is_learnt(config):
     torch.manual_seed(0)
-    net = AprNet(TINY)
-    inputs = [prepare_inputs(_cloud(i), TINY) for i in range(4)]
+    net = AprNet(config)
+    inputs = [prepare_inputs(_cloud(i), config) for i in range(4)]
     points = torch.as_tensor(np.stack([i[0] for i in inputs]))
     images = torch.as_tensor(np.stack([i[1] for i in inputs]))
-    groups = batch_groups([sample_groups(i[0], TINY) for i in inputs])
+    groups = batch_groups([sample_groups(i[0], config) for i in inputs])
     assert points.shape == (4, 128, 3) and images.shape == (4, 2, 16, 64)
     target = torch.randn(4, 6) * 0.5
     optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
@@ -219,6 +245,20 @@ def test_train_keeps_the_best_epoch_resumes_and_saves_load_attach(tmp_path):
     write_sequence(tmp_path / "no_poses", clouds[:2], None, None)
     with pytest.raises(AprError, match="has no poses"):
         train_pose_model([tmp_path / "no_poses"], tmp_path / "x", config, cache_dir=cache)
+
+
+def test_a_randla_pose_model_trains_saves_and_loads(tmp_path):
+    clouds, _ = _map(tmp_path / "map")
+    _map(tmp_path / "val")
+    train_pose_model([tmp_path / "map"], tmp_path / "pointnet", TrainingConfig(epochs=1, batch_size=3, model=TINY),
+                     cache_dir=tmp_path / "cache")
+    config = TrainingConfig(epochs=1, batch_size=3, model=TINY_RANDLA)
+    regressor = train_pose_model([tmp_path / "map"], tmp_path / "apr", config, tmp_path / "val", tmp_path / "cache")
+    assert np.isfinite(regressor.info["history"][0]["loss"])
+    assert len(list((tmp_path / "cache").glob("map-*.npz"))) == 2  # the backbones' groups are cached apart
+    loaded = load_pose_model(tmp_path / "apr")
+    assert loaded.net.config.point_backbone == "randla" and loaded.net.config.randla_levels == ((8, 16, 4), (8, 32, 4))
+    assert np.allclose(loaded.predict(clouds[0])[0], regressor.predict(clouds[0])[0], atol=1e-5)
 
 
 def test_prepared_views_are_cached_and_lateral_views_move_the_pose(tmp_path):

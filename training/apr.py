@@ -202,6 +202,8 @@ def _preparation_key(path: Path, poses: np.ndarray, frames: list[str], config: A
                 "set_abstraction": config.set_abstraction, "range_points": config.range_points,
                 "max_range": config.max_range, "sensor": config.sensor, "offsets": list(offsets),
                 "place_encoder": config.place_encoder and place_encoder(config.place_encoder).config_hash}
+    if config.point_backbone == "randla":  # other points and groups (PointNet++ caches keep their keys)
+        settings["randla_levels"] = config.randla_levels
     digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
     digest.update(np.ascontiguousarray(poses, np.float64).tobytes())
     return digest.hexdigest()[:20]
@@ -222,7 +224,7 @@ def prepare_sequence(path: str | os.PathLike, config: AprConfig, lti_offsets: tu
     offsets = (0.0, *(float(o) for o in lti_offsets))
     cache = Path(cache_dir or default_cache_dir())
     file = cache / f"{path.name}-{_preparation_key(path, sequence.poses, sequence.frames, config, offsets)}.npz"
-    levels = len(config.set_abstraction)
+    levels = config.point_levels
     if file.is_file():
         return PreparedViews.load(file, levels)
     points, clouds, groups, poses, frames, view_offsets, places = [], [], [], [], [], [], []
