@@ -28,6 +28,8 @@ the map is needed at query time: the map is in the weights.
 - Loss (PELoc eq. 7 on the regressed part): cross-entropy of the world cell plus `offset_weight` times the L1
   of the offset (in cells) and height (in 10 m); optionally PELoc's KP-CL on the cell features
   (`key_point_contrastive_loss`, through the `contrastive_dim` projection).
+- Window (`ScanWindow`, `predict_window`; STCLoc's temporal constraint, paper 001): the newest scan's pose from
+  one RANSAC over the correspondences of several scans of the drive, brought into its frame by their odometry.
 """
 
 from __future__ import annotations

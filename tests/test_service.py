@@ -477,6 +477,8 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
                  422, "invalid_request", "takes at most 5")
     assert_error(filled.post("/v1/databases/k/query", files=files[:2], data={"odometry": json.dumps(odometry[:2])}),
                  400, "malformed_scan", "one file part named 'scan'")
+    assert_error(filled.post("/v1/databases/k/query", files=[("earlier", (f"{i}.bin", b"x")) for i in range(17)]),
+                 400, "malformed_scan", "unreadable multipart body", "at most 16 scans")
     assert_error(filled.post("/v1/databases/k/query", files=[("earlier", ("a.bin", b"")), files[2]],
                              data={"odometry": json.dumps(odometry[1:])}),
                  400, "malformed_scan", "earlier a.bin: empty")

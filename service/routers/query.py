@@ -11,6 +11,7 @@ import faiss
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException
 
 from lidarplace.index import DatabaseError, PlaceFilter
 from lidarplace.index.localise import locate, window_poses
@@ -105,9 +106,9 @@ async def _window_parts(request: Request, format: str | None) -> ScanWindowParts
     and `odometry` (JSON: one pose per scan, the earlier ones first, each 4x4 or the 12 values of a KITTI line)."""
     try:
         form = await request.form(max_files=MAX_WINDOW_SCANS, max_fields=4)
-    except Exception as error:  # python-multipart's own errors, e.g. too many parts
-        raise MalformedScan(f"unreadable multipart body ({error}); expected parts scan, earlier (repeatable) and "
-                            f"odometry, at most {MAX_WINDOW_SCANS} scans") from None
+    except HTTPException as error:  # what Starlette makes of the multipart parser's errors, e.g. too many files
+        raise MalformedScan(f"unreadable multipart body ({error.detail}); expected parts scan, earlier (repeatable) "
+                            f"and odometry, at most {MAX_WINDOW_SCANS} scans") from None
     unknown = set(form.keys()) - {"scan", "earlier", "odometry"}
     if unknown:
         raise Unprocessable(f"unknown parts {sorted(unknown)}; expected scan, earlier (repeatable) and odometry")
@@ -133,10 +134,10 @@ async def _window_parts(request: Request, format: str | None) -> ScanWindowParts
 
 
 def _check_window(name: str, pose_model, scans: int) -> None:
-    window = getattr(pose_model, "window", None)
     if pose_model is None:
         raise Unprocessable(f"database {name!r} has no pose model: earlier scans are for one with a window; send the "
                             "query scan alone")
+    window = getattr(pose_model, "window", None)
     if window is None:
         raise Unprocessable(f"database {name!r}'s pose model takes one scan (it has no window: lidarplace train-pose "
                             "--window); send the query scan alone")
