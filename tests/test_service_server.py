@@ -257,7 +257,14 @@ def test_sixty_seconds_of_queries_while_databases_are_built_deleted_and_changed(
                     while time.monotonic() < deadline and job.state in ("queued", "running"):
                         time.sleep(0.5)
                         job = client.get_job(job.id)
-                    builds.append(job.state if job.state != "running" else client.cancel_job(job.id).state)
+                    if job.state in ("queued", "running"):  # at the deadline: cancelled, so that every build ends
+                        try:
+                            job = client.cancel_job(job.id)
+                        except ApiError as error:  # it ended in between
+                            if error.status != 409:
+                                raise
+                            job = client.get_job(job.id)
+                    builds.append(job.state)
 
         def delete_and_create_again():
             with LidarplaceClient(server.url, api_key=KEY, timeout=60) as client:
