@@ -35,8 +35,8 @@ import torch
 
 from lidarplace.index.odometry import lidar_odometry
 from lidarplace.models.apr_config import AprConfig, AprError, preset
-from lidarplace.models.scene_coordinates import ScrConfig, travelled, window_frames
-from lidarplace.scans.poses import pose_errors
+from lidarplace.models.scene_coordinates import ScrConfig, window_frames
+from lidarplace.scans.poses import pose_errors, travelled
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
 from lidarplace.training.apr import TrainingConfig, error_summary, train_pose_model

@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from lidarplace.index.odometry import lidar_odometry
 from lidarplace.models.apr import place_descriptors
-from lidarplace.models.scene_coordinates import ScanWindow, prepare_scan, solve_window, travelled, window_frames
+from lidarplace.models.scene_coordinates import ScanWindow, prepare_scan, solve_window, window_frames
+from lidarplace.scans.poses import travelled
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.pose_models import load_pose_model
 
@@ -58,15 +59,15 @@ def main() -> None:
         found.append(model.scan_correspondences(image, None if place is None else place[0], centroids, counts))
     path_m, rows = travelled(odometry), []
     for scans, spacing in args.windows:
-        window = ScanWindow(max(scans, 2), spacing or 1.0)
+        window = ScanWindow(scans, spacing) if scans > 1 else None
         poses = []
         for frame in range(len(sequence)):
-            chosen = window_frames(path_m, frame, window) if scans > 1 else [frame]
+            chosen = [frame] if window is None else window_frames(path_m, frame, window)
             newest_T_scans = np.linalg.inv(odometry[frame]) @ odometry[chosen]
             poses.append(solve_window([found[i] for i in chosen], newest_T_scans, model.config,
                                       np.random.default_rng(0)).poses[0])  # as a query's own RANSAC
         errors, _ = summary(np.stack(poses), sequence.poses)
-        drift = odometry_drift(odometry, sequence.poses, window) if scans > 1 else 0.0
+        drift = 0.0 if window is None else odometry_drift(odometry, sequence.poses, window)
         rows.append({"scans": scans, "spacing_m": spacing, **errors, "odometry_worst_m": drift})
     print(f"{args.model} on {args.sequence}: {len(sequence)} frames, scans brought together by "
           f"{'the true poses' if args.truth else f'LiDAR odometry ({odometry_seconds:.0f} s)'}")

@@ -26,6 +26,7 @@ from lidarplace.index.store import PlaceFilter
 from lidarplace.index.verify import Calibration, RegistrationConfig, Verification, verify
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Description, Encoder, EncoderError, encoder_from_identity
+from lidarplace.models.scene_coordinates import check_window_size
 from lidarplace.scans.poses import PoseFileError, check_poses
 from lidarplace.scans.sequence import Sequence
 
@@ -82,6 +83,14 @@ def database_encoder(database: PlaceDatabase, options: dict | None = None) -> En
                             "--encoder-option checkpoint=FOLDER") from None
 
 
+def check_window(pose_model: PoseModel | None, scans: int) -> None:
+    """Refuse a window of `scans` scans that the pose model cannot take (none, or one without a window)."""
+    if pose_model is None:
+        raise AprError("the database has no pose model: earlier scans are for one with a window; send the query "
+                       "scan alone")
+    check_window_size(getattr(pose_model, "window", None), scans, pose_model.method)
+
+
 def window_poses(odometry: np.ndarray, scans: int) -> np.ndarray:
     """(K, 4, 4): each scan of a window in the newest one's frame, from their poses in any one frame (newest last)."""
     odometry = np.asarray(odometry, np.float64)
@@ -109,9 +118,7 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
     if int(verify_top) != verify_top or not 0 <= verify_top <= k:
         raise DatabaseError(f"verify_top must be an integer in [0, k={k}], got {verify_top}")
     if len(earlier):
-        if not hasattr(pose_model, "predict_window"):
-            raise AprError("earlier scans are for a pose model with a window; " + (
-                "there is no pose model" if pose_model is None else f"this one ({pose_model.method}) takes one scan"))
+        check_window(pose_model, len(earlier) + 1)
         if odometry is None:
             raise AprError("earlier scans need their poses: odometry, one pose per scan (newest last) in any one frame")
         newest_T_scans = window_poses(odometry, len(earlier) + 1)

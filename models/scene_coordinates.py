@@ -348,22 +348,23 @@ class ScanWindow:
                            f"{self.spacing_m} m apart")
 
 
-def travelled(poses: np.ndarray) -> np.ndarray:
-    """(N,) metres of path in the plane from the first pose to each."""
-    steps = np.linalg.norm(np.diff(np.asarray(poses)[:, :2, 3], axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)])
-
-
 def window_frames(path_m: np.ndarray, frame: int, window: ScanWindow) -> list[int]:
     """The frames of a drive that a window ending at `frame` takes, oldest first: for j = 1 .. scans - 1 the
-    last frame at least j * spacing_m of path (`travelled`) before it, then `frame`; fewer near the drive's start."""
-    chosen = [frame]
-    for step in range(1, window.scans):
-        earlier = np.flatnonzero(path_m[:frame + 1] <= path_m[frame] - step * window.spacing_m)
-        if not len(earlier):
-            break
-        chosen.append(int(earlier[-1]))
-    return chosen[::-1]
+    last frame at least j * spacing_m of path (`scans.poses.travelled`, never decreasing) before it, then `frame`;
+    fewer near the drive's start."""
+    targets = path_m[frame] - window.spacing_m * np.arange(window.scans - 1, 0, -1)
+    earlier = np.searchsorted(path_m[:frame + 1], targets, side="right") - 1
+    return [int(index) for index in earlier if index >= 0] + [frame]
+
+
+def check_window_size(window: ScanWindow | None, scans: int, method: str = "scene-coordinates") -> None:
+    """Refuse a window of `scans` scans where a pose model's `window` cannot take it."""
+    if window is None:
+        raise AprError(f"this pose model ({method}) takes one scan: it has no window of earlier scans "
+                       "(lidarplace train-pose --window)")
+    if scans > window.scans:
+        raise AprError(f"a window of {scans} scans; this pose model takes at most {window.scans} (the newest and "
+                       f"earlier ones about {window.spacing_m:g} m of path apart)")
 
 
 def solve_window(found: list[tuple], newest_T_scans: np.ndarray, config: ScrConfig, rng: np.random.Generator
@@ -490,12 +491,7 @@ class SceneCoordinateRegressor:
                            f"{newest_T_scans.shape}")
         if len(clouds) == 1:
             return self.predict(clouds[0], place)
-        if self.window is None:
-            raise AprError("this pose model takes one scan: it was trained without a window of earlier scans "
-                           "(lidarplace train-pose --window)")
-        if len(clouds) > self.window.scans:
-            raise AprError(f"a window of {len(clouds)} scans; this pose model takes at most {self.window.scans} "
-                           f"(the newest and earlier ones about {self.window.spacing_m:g} m of path apart)")
+        check_window_size(self.window, len(clouds), self.method)
         inputs = self._prepared(clouds)
         clouds = [np.asarray(c) for c in clouds]
         places = place_descriptors(clouds if place is None else clouds[:-1], self.config)

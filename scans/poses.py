@@ -156,6 +156,12 @@ def read_pose_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | Non
     return check_poses(poses, str(path)), times, files
 
 
+def travelled(poses: np.ndarray) -> np.ndarray:
+    """(N,) metres of path in the plane from the first pose to each."""
+    steps = np.linalg.norm(np.diff(np.asarray(poses)[:, :2, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
 def pose_errors(estimates: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position (m) and rotation (rad) errors of (N, 4, 4) estimates against (N, 4, 4) ground truth."""
     estimates, truth = np.asarray(estimates, np.float64), np.asarray(truth, np.float64)

@@ -16,9 +16,9 @@ from lidarplace.models.scene_coordinates import (
     grid_input,
     key_point_contrastive_loss,
     solve_pose,
-    travelled,
     window_frames,
 )
+from lidarplace.scans.poses import travelled
 from lidarplace.scans.preprocess import transform_points
 from lidarplace.training.pose_models import attach_to_database, database_pose_model, load_pose_model
 from lidarplace.training.scene_coordinates import (

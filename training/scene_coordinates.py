@@ -53,11 +53,10 @@ from lidarplace.models.scene_coordinates import (
     inlier_features,
     key_point_contrastive_loss,
     offset_targets,
-    travelled,
     window_frames,
 )
 from lidarplace.scans.io import write_atomic
-from lidarplace.scans.poses import pose_errors
+from lidarplace.scans.poses import pose_errors, travelled
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.apr import Augmentation, augmentation_transform, error_summary, plot_validation, score_errors
 from lidarplace.training.pose_state import cosine_schedule, logistic_confidence, resume, save_state

@@ -14,7 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 
 from lidarplace.index import DatabaseError, PlaceFilter
-from lidarplace.index.localise import locate, window_poses
+from lidarplace.index.localise import check_window, locate, window_poses
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.verify import VerificationError
 from lidarplace.models.apr_config import AprError
@@ -90,7 +90,10 @@ async def query(
             verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
         pose_model = databases.pose_model(name, database)
         if len(window.scans) > 1:
-            _check_window(name, pose_model, len(window.scans))
+            try:
+                check_window(pose_model, len(window.scans))
+            except AprError as error:
+                raise Unprocessable(f"database {name!r}: {error}") from None
         return await run_in_threadpool(_answer, name, database, batcher, window, settings, top_n, where,
                                        min(verify_top, top_n), pose_model, preview)
 
@@ -131,19 +134,6 @@ async def _window_parts(request: Request, format: str | None) -> ScanWindowParts
             raise Unprocessable(f"odometry: {error}; expected a JSON list of {len(scans)} poses (4x4 or 12 values)") \
                 from None
     return ScanWindowParts(scans, odometry if len(scans) > 1 else None)
-
-
-def _check_window(name: str, pose_model, scans: int) -> None:
-    if pose_model is None:
-        raise Unprocessable(f"database {name!r} has no pose model: earlier scans are for one with a window; send the "
-                            "query scan alone")
-    window = getattr(pose_model, "window", None)
-    if window is None:
-        raise Unprocessable(f"database {name!r}'s pose model takes one scan (it has no window: lidarplace train-pose "
-                            "--window); send the query scan alone")
-    if scans > window.scans:
-        raise Unprocessable(f"{scans} scans sent; database {name!r}'s pose model takes at most {window.scans} (the "
-                            f"query and earlier ones about {window.spacing_m:g} m of path apart)")
 
 
 def _verified(located) -> PoseEstimate | None:
