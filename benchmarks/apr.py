@@ -20,7 +20,9 @@ registration, verified or not).
 
     .venv/bin/python benchmarks/apr.py --worlds var/apr/urban-9101 var/apr/campus-9102 --out var/apr/bench \\
         --minutes 25 [--method apr --epochs 150 [--apr-config '{"point_backbone": "randla"}']]
-        [--scr-config '{"grid": "cartesian"}'] [--window 5 --window-spacing 15] [--hku] [--threads 2]
+        [--scr-config '{"grid": "cartesian"}'] [--kp-cl 2] [--window 5 --window-spacing 15] [--hku] [--threads 2]
+
+Every pose model on the same worlds and budget in one table: `benchmarks/pose_models.py`.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import torch
 
 from lidarplace.index.odometry import lidar_odometry
 from lidarplace.models.apr_config import AprConfig, AprError, preset
-from lidarplace.models.scene_coordinates import ScrConfig, window_frames
+from lidarplace.models.scene_coordinates import KP_CL_DIM, ScrConfig, window_frames
 from lidarplace.scans.poses import pose_errors, travelled
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
@@ -163,7 +165,8 @@ def train(maps: list[Path], validation: Path | None, out: Path, args) -> tuple:
         config = TrainingConfig(**budget, model=preset(args.preset, **args.apr_config, sensor=sensor))
         regressor = train_pose_model(maps, out, config, validation, args.cache)
     else:
-        config = ScrTrainingConfig(**budget, model=ScrConfig.from_dict({**args.scr_config, "sensor": sensor}),
+        fields = {**({"contrastive_dim": KP_CL_DIM} if args.kp_cl else {}), **args.scr_config, "sensor": sensor}
+        config = ScrTrainingConfig(**budget, model=ScrConfig.from_dict(fields), contrastive_weight=args.kp_cl,
                                    window_scans=args.window, window_spacing_m=args.window_spacing)
         regressor = train_scene_coordinates(maps, out, config, validation, args.cache)
     return regressor, sensor, time.perf_counter() - started
@@ -276,6 +279,8 @@ def main() -> None:
     parser.add_argument("--apr-config", type=config_overrides("AprConfig", lambda values: AprConfig(**values)),
                         default={}, help='apr only: AprConfig fields to change, as JSON, e.g. '
                                          '\'{"point_backbone": "randla"}\'')
+    parser.add_argument("--kp-cl", type=float, default=0.0,
+                        help="scene-coordinates only: weight of PELoc's key-point contrastive loss (paper: 2)")
     parser.add_argument("--epochs", type=int, default=None, help="default: the method's")
     parser.add_argument("--minutes", type=float, default=60.0, help="training wall-time budget per map")
     parser.add_argument("--window", type=int, default=5,
@@ -287,6 +292,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.scr_config and args.method != "scene-coordinates":
         parser.error("--scr-config sets scene-coordinate options; --method apr takes --preset and --apr-config")
+    if args.kp_cl and args.method != "scene-coordinates":
+        parser.error("--kp-cl is a scene-coordinate option")
     if args.apr_config and args.method != "apr":
         parser.error("--apr-config sets APR options; --method scene-coordinates takes --scr-config")
     torch.set_num_threads(args.threads)

@@ -457,8 +457,8 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
     if epoch == 0 and model.place_encoder and config.place_warmup_steps:
         _warm_up_place(net, views, normalisation, config, rng)
     truth = None if checked is None else checked.poses[checked.offsets == 0]
-    while epoch < config.epochs and not (config.max_minutes and time.perf_counter() - started
-                                         > 60 * config.max_minutes):
+    while epoch < config.epochs and not (epoch and config.max_minutes  # one epoch at least, for weights to keep
+                                         and time.perf_counter() - started > 60 * config.max_minutes):
         net.train()
         pool = rft_frames(views.lengths, config.rft_ratio, rng)
         order = rng.permutation(pool)

@@ -273,8 +273,8 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
     regressor = SceneCoordinateRegressor(net, classes, normalisation)
     started = time.perf_counter() - sum(row["seconds"] for row in history)
     weights = torch.as_tensor(labels >= 0, dtype=torch.float32) + 1e-6  # a scan without cells draws any
-    while epoch < config.epochs and not (config.max_minutes and time.perf_counter() - started
-                                         > 60 * config.max_minutes):
+    while epoch < config.epochs and not (epoch and config.max_minutes  # one epoch at least, for weights to keep
+                                         and time.perf_counter() - started > 60 * config.max_minutes):
         net.train()
         epoch_started, losses, order = time.perf_counter(), [], rng.permutation(len(views.images))
         for step in range(steps_per_epoch):
