@@ -127,25 +127,28 @@ def locate_command(
                                                 "(repeatable, oldest first; docs/pose.md)."),
     odometry: Path = typer.Option(None, help="With --earlier: KITTI-layout poses of the earlier scans and then the "
                                              "query, one line each, in any one frame (e.g. the robot's odometry)."),
+    times: Path = typer.Option(None, help="With --earlier: their times and then the query's, one per line (s, as a "
+                                          "KITTI times.txt), checked to be increasing."),
 ) -> None:
     """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
     from lidarplace.index.database import PlaceDatabase
     from lidarplace.index.localise import database_encoder, locate, located_json
     from lidarplace.scans.io import read_scan
-    from lidarplace.scans.poses import read_kitti_poses
+    from lidarplace.scans.poses import read_kitti_poses, read_times
 
     with _exit_on_bad_input():
         _check_verify_top(verify_top, top)
-        if odometry is not None and not earlier:
-            raise UsageError("--odometry gives the poses of --earlier scans; pass those too")
+        if (odometry is not None or times is not None) and not earlier:
+            raise UsageError("--odometry and --times are of --earlier scans; pass those too")
         points = read_scan(scan).points
         window = [read_scan(path).points for path in earlier]
         poses = read_kitti_poses(odometry) if odometry is not None else None
+        stamps = read_times(times) if times is not None else None
         with PlaceDatabase.open(db) as database:
             model = _pose_model_of(database, pose_model)
             encoder = database_encoder(database, encoder_options(encoder_option))
             located = locate(database, encoder, points, top, verify_top, pose_model=model, earlier=window,
-                             odometry=poses)
+                             odometry=poses, times=stamps)
     typer.echo(json.dumps(located_json(located), indent=2))
 
 

@@ -157,14 +157,18 @@ class _Endpoints:
               sessions: list[str] | None = None, time_range: tuple[float | None, float | None] | None = None,
               near: tuple[float, float] | None = None, radius: float | None = None,
               verify_top: int | None = None, earlier: list[ScanInput] = (),
-              odometry: np.ndarray | None = None) -> QueryResult:
+              odometry: np.ndarray | None = None, times: list[float] | None = None,
+              pose_method: str | None = None) -> QueryResult:
         """Top-N places; `verify_top` places registered for a pose (default: 1 where the database keeps place
         scans, else 0). `earlier`: scans of the same drive before this one (oldest first) for a pose model with a
-        window, with `odometry`, the (K, 4, 4) poses of them and this scan last, in any one frame."""
+        window, with `odometry`, the (K, 4, 4) poses of them and this scan last, in any one frame, and optionally
+        their `times` (s, same order). `pose_method` ("apr-bica" or "scene-coordinates"): refused where the
+        database's pose model is of another kind."""
         time_from, time_to = time_range or (None, None)
         near_x, near_y = near or (None, None)
         params = _present({"top_n": top_n, "session": sessions, "time_from": time_from, "time_to": time_to,
-                           "near_x": near_x, "near_y": near_y, "radius": radius, "verify_top": verify_top})
+                           "near_x": near_x, "near_y": near_y, "radius": radius, "verify_top": verify_top,
+                           "pose_method": pose_method})
         path = f"/v1/databases/{database}/query"
         if not len(earlier):
             content, format, _ = scan_body(scan, format)
@@ -174,7 +178,8 @@ class _Endpoints:
         for part, value in [*(("earlier", e) for e in earlier), ("scan", scan)]:
             content, chosen, name = scan_body(value, format)
             files.append((part, (name, content, FORMAT_TYPES.get(chosen, "application/octet-stream"))))
-        data = None if odometry is None else {"odometry": json.dumps(np.asarray(odometry, float).tolist())}
+        data = {name: json.dumps(np.asarray(value, float).tolist())
+                for name, value in (("odometry", odometry), ("times", times)) if value is not None} or None
         return self._send(Call("POST", path, params=params, files=files, data=data, parse=_model(QueryResult)))
 
     # ---- jobs

@@ -32,6 +32,7 @@ from lidarplace.scans.sequence import Sequence
 
 APR_SEARCH_RADIUS = 10.0  # metres around the APR position searched when no retrieved place verifies
 APR_SEEDED = 2  # places near the APR pose registered
+POSE_METHODS = ("apr-bica", "scene-coordinates")  # the `method` of each kind of pose model
 
 
 class PoseModel(Protocol):
@@ -83,12 +84,35 @@ def database_encoder(database: PlaceDatabase, options: dict | None = None) -> En
                             "--encoder-option checkpoint=FOLDER") from None
 
 
-def check_window(pose_model: PoseModel | None, scans: int) -> None:
-    """Refuse a window of `scans` scans that the pose model cannot take (none, or one without a window)."""
+def check_window(pose_model: PoseModel | None, scans: int, times: np.ndarray | None = None) -> None:
+    """Refuse a window of `scans` scans that the pose model cannot take (none, or one without a window), or
+    whose `times` (seconds, one per scan, if the client sent them) are not oldest first with the query last."""
     if pose_model is None:
         raise AprError("the database has no pose model: earlier scans are for one with a window; send the query "
                        "scan alone")
     check_window_size(getattr(pose_model, "window", None), scans, pose_model.method)
+    if times is None:
+        return
+    times = np.asarray(times, np.float64)
+    if times.shape != (scans,) or not np.isfinite(times).all():
+        raise AprError(f"expected one finite time per scan of the window ({scans}, oldest first, the query's last), "
+                       f"got {times.tolist() if times.size <= scans + 2 else f'an array of shape {times.shape}'}")
+    backwards = np.flatnonzero(np.diff(times) <= 0)
+    if len(backwards):
+        i = int(backwards[0])
+        raise AprError(f"the window's scans are out of time order: scan {i + 2} at {times[i + 1]:.6f} s is not after "
+                       f"scan {i + 1} at {times[i]:.6f} s; expected the earlier scans oldest first and the query last")
+
+
+def check_pose_method(pose_model: PoseModel | None, wanted: str | None) -> None:
+    """Refuse a request for a pose from a kind of model (`wanted`, one of POSE_METHODS) that the database's is not."""
+    if wanted is None or (pose_model is not None and pose_model.method == wanted):
+        return
+    if wanted not in POSE_METHODS:
+        raise AprError(f"unknown pose method {wanted!r}; expected one of {', '.join(POSE_METHODS)}")
+    have = "the database has no pose model" if pose_model is None else \
+        f"the database's pose model is {pose_model.method}"
+    raise AprError(f"the request asks for pose method {wanted}, but {have}")
 
 
 def window_poses(odometry: np.ndarray, scans: int) -> np.ndarray:
@@ -110,15 +134,16 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
            scans: PlaceScans | None = None, calibration: Calibration | None = None,
            config: RegistrationConfig = RegistrationConfig(), pose_model: PoseModel | None = None,
            where: PlaceFilter | None = None, description: Description | None = None,
-           earlier: list[np.ndarray] = (), odometry: np.ndarray | None = None) -> Located:
+           earlier: list[np.ndarray] = (), odometry: np.ndarray | None = None, times: np.ndarray | None = None
+           ) -> Located:
     """Top-`k` places of a scan, the first `verify_top` of them registered, and the query's pose; with
     `description`, the encoder's description of `points` computed already. `earlier`: scans of the same drive
     before this one (oldest first) for a pose model with a window, with `odometry`, the (K, 4, 4) poses of all
-    of them and this one last, in any one frame."""
+    of them and this one last, in any one frame, and optionally their `times` (s), checked for their order."""
     if int(verify_top) != verify_top or not 0 <= verify_top <= k:
         raise DatabaseError(f"verify_top must be an integer in [0, k={k}], got {verify_top}")
     if len(earlier):
-        check_window(pose_model, len(earlier) + 1)
+        check_window(pose_model, len(earlier) + 1, times)
         if odometry is None:
             raise AprError("earlier scans need their poses: odometry, one pose per scan (newest last) in any one frame")
         newest_T_scans = window_poses(odometry, len(earlier) + 1)

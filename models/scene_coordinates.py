@@ -449,14 +449,15 @@ class SceneCoordinateRegressor:
         """Each scan's `prepare_scan` inputs; a scan its sensor profile cannot have seen is refused."""
         profile = get_sensor(self.config.sensor)
         inputs = []
-        for cloud in clouds:
+        for index, cloud in enumerate(clouds):
             cloud = np.asarray(cloud)
+            which = "the scan" if len(clouds) == 1 else f"scan {index + 1} of {len(clouds)}"
             if cloud.ndim != 2 or cloud.shape[1] < 3 or not len(cloud):
-                raise AprError(f"expected a non-empty (N, 3) cloud, got shape {cloud.shape}")
+                raise AprError(f"{which}: expected a non-empty (N, 3) cloud, got shape {cloud.shape}")
             problem = scan_mismatch(cloud[::4] if len(cloud) >= 4000 else cloud, profile)
             if problem is not None:
-                raise AprError(f"the scan does not look like one of the pose model's sensor ({self.config.sensor}): "
-                               f"{problem}; expected a scan from the sensor the model was trained on")
+                raise AprError(f"{which} does not look like one of the pose model's sensor ({self.config.sensor}): "
+                               f"{problem}; expected scans from the sensor the model was trained on")
             inputs.append(prepare_scan(cloud[:, :3], self.config))
         return inputs
 

@@ -22,7 +22,7 @@ from lidarplace.index.localise import database_encoder
 from lidarplace.index.place_scans import keep_place_scans
 from lidarplace.index.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
-from lidarplace.scans.poses import pose_errors, write_kitti_poses
+from lidarplace.scans.poses import pose_errors, write_kitti_poses, write_times
 from lidarplace.scans.sequence import open_sequence, write_sequence
 from lidarplace.scans.synthetic import simulate
 
@@ -123,16 +123,20 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     assert json.loads((tmp_path / "apr" / "scr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
 
     write_kitti_poses(tmp_path / "odometry.txt", query.poses[[0, 2, 4]])
+    write_times(tmp_path / "times.txt", query.times[[0, 2, 4]])
+    write_times(tmp_path / "shuffled.txt", query.times[[2, 0, 4]])
     window = ["--earlier", str(query.frames[0]), "--earlier", str(query.frames[2])]
     result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--top", "3",
                                  "--pose-model", str(tmp_path / "apr"), *window, "--odometry",
-                                 str(tmp_path / "odometry.txt")])
+                                 str(tmp_path / "odometry.txt"), "--times", str(tmp_path / "times.txt")])
     assert result.exit_code == 0, result.output
     windowed = json.loads(result.output)["apr"]
     assert windowed["scans"] == 3 and windowed["calibrated"] and windowed["pose"] != answer["apr"]["pose"]
-    for wrong, expected in ((window, "need their poses"), (["--odometry", str(tmp_path / "odometry.txt")],
-                                                           "pass those too"),
-                            ([*window[:2], "--odometry", str(tmp_path / "odometry.txt")], "(2, newest last)")):
+    odometry = ["--odometry", str(tmp_path / "odometry.txt")]
+    for wrong, expected in ((window, "need their poses"), (odometry, "pass those too"),
+                            ([*window[:2], *odometry], "(2, newest last)"),
+                            ([*window, *odometry, "--times", str(tmp_path / "shuffled.txt")], "times go backwards"),
+                            ([*window, "--times", str(tmp_path / "times.txt")], "need their poses")):
         result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--pose-model",
                                      str(tmp_path / "apr"), *wrong])
         assert result.exit_code == 2 and expected in result.output, result.output

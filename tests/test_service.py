@@ -432,6 +432,8 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     assert_error(filled.post("/v1/databases/k/query", files=[("earlier", ("a.bin", body[:16])), ("scan", ("q", body))],
                              data={"odometry": json.dumps([list(np.eye(4)[:3].ravel())] * 2)}),
                  422, "invalid_request", "has no pose model")
+    assert_error(filled.post("/v1/databases/k/query", content=body, params={"pose_method": "scene-coordinates"}),
+                 409, "conflict", "asks for pose method scene-coordinates, but the database has no pose model")
     frames = [94, 95, 198, 199]
     poses = np.repeat(np.eye(4)[None], 4, axis=0)
     poses[:, 0, 3] = frames
@@ -467,11 +469,33 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     assert alone["matches"] == windowed.json()["matches"]  # the places are the query scan's
     assert alone["pose_estimates"]["apr"] == filled.post("/v1/databases/k/query", content=query).json()[
         "pose_estimates"]["apr"] != window_apr
+    in_order = {"odometry": json.dumps(odometry), "times": "[10.0, 11.5, 13.0]"}
+    assert filled.post("/v1/databases/k/query", files=files, data=in_order).json()["pose_estimates"]["apr"] == \
+        window_apr
     for wrong, expected in (({}, "need their poses"), ({"odometry": json.dumps(odometry[:2])}, "3 poses"),
                             ({"odometry": "[[1, 2]"}, "JSON list"),
                             ({"odometry": json.dumps([[2.0] + row[1:] for row in odometry])}, "not orthonormal"),
-                            ({"odometry": json.dumps(odometry), "heading": "1"}, "unknown parts")):
+                            ({"odometry": json.dumps(odometry), "heading": "1"}, "unknown parts"),
+                            ({**in_order, "times": "[11.5, 10.0, 13.0]"},
+                             "out of time order: scan 2 at 10.000000 s is not after scan 1 at 11.500000 s"),
+                            ({**in_order, "times": "[10.0, 13.0, 13.0]"}, "scan 3 at 13.000000 s is not after"),
+                            ({**in_order, "times": "[10.0, 13.0]"}, "one finite time per scan of the window (3"),
+                            ({**in_order, "times": "[10.0, null, 13.0]"}, "one finite time per scan"),
+                            ({**in_order, "times": "ten"}, "times: "),):
         assert_error(filled.post("/v1/databases/k/query", files=files, data=wrong), 422, "invalid_request", expected)
+    assert_error(filled.post("/v1/databases/k/query", files=files[2:], data={"times": "[1.0]"}),
+                 422, "invalid_request", "with the query scan alone, send none")
+    wide = read_scan(real_data / "kitti00/000095.bin").points
+    narrow_earlier = wide[np.abs(np.arctan2(wide[:, 1], wide[:, 0])) < np.radians(30)][::2].tobytes()
+    assert_error(filled.post("/v1/databases/k/query", files=[("earlier", ("a.bin", narrow_earlier)), *files[1:]],
+                             data=in_order),  # another sensor's field of view among the window's scans
+                 400, "malformed_scan", "scan 1 of 3 does not look like one of the pose model's sensor (hdl64)")
+    assert filled.post("/v1/databases/k/query", content=body, params={"pose_method": "scene-coordinates"}
+                       ).status_code == 200
+    assert_error(filled.post("/v1/databases/k/query", content=body, params={"pose_method": "apr-bica"}),
+                 409, "conflict", "asks for pose method apr-bica, but the database's pose model is scene-coordinates")
+    assert_error(filled.post("/v1/databases/k/query", content=body, params={"pose_method": "icp"}),
+                 422, "invalid_request", "pose_method")
     too_many = [("earlier", (f"{i}.bin", earlier[0][:16])) for i in range(5)] + [("scan", ("q.bin", query))]
     assert_error(filled.post("/v1/databases/k/query", files=too_many, data={"odometry": json.dumps(odometry * 2)}),
                  422, "invalid_request", "takes at most 5")

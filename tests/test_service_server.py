@@ -94,8 +94,12 @@ def test_client_covers_every_endpoint(tmp_path):
         assert client.query("c", street_scan(9), near=(5, 6), radius=1).matches[0].frame == 9
         assert [m.frame for m in client.query("c", street_scan(9), time_range=(0.5, 2.5)).matches] in ([1, 2], [2, 1])
         with pytest.raises(ApiError, match="has no pose model") as refused:  # the window's parts arrived
-            client.query("c", street_scan(9), earlier=[street_scan(8)], odometry=np.stack([np.eye(4)] * 2))
+            client.query("c", street_scan(9), earlier=[street_scan(8)], odometry=np.stack([np.eye(4)] * 2),
+                         times=[8.0, 9.0])
         assert refused.value.status == 422
+        with pytest.raises(ApiError, match="asks for pose method apr-bica") as refused:
+            client.query("c", street_scan(9), pose_method="apr-bica")
+        assert refused.value.status == 409
         client.delete_place("c", one.ids[0])
         assert [d.name for d in client.list_databases()] == ["c"] and client.get_database("c").places == 3
         assert 'lidarplace_database_places{database="c"} 3.0' in client.metrics()

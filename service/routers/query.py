@@ -6,6 +6,7 @@ import json
 import math
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import faiss
 import numpy as np
@@ -14,7 +15,7 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 
 from lidarplace.index import DatabaseError, PlaceFilter
-from lidarplace.index.localise import check_window, locate, window_poses
+from lidarplace.index.localise import POSE_METHODS, check_pose_method, check_window, locate, window_poses
 from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.verify import VerificationError
 from lidarplace.models.apr_config import AprError
@@ -40,7 +41,9 @@ QUERY_BODY = {"requestBody": {
                     "earlier": {"type": "array", "items": {"type": "string", "format": "binary"},
                                 "description": "Earlier scans of the drive, oldest first."},
                     "odometry": {"type": "string", "description": "JSON: one pose per scan (earlier ones first, "
-                                 "the query's last) in any one frame, each 4x4 or the 12 values of a KITTI line."}}}}}}}
+                                 "the query's last) in any one frame, each 4x4 or the 12 values of a KITTI line."},
+                    "times": {"type": "string", "description": "Optional JSON: one time (s) per scan in the same "
+                              "order, checked to be increasing."}}}}}}}
 
 
 def place_filter(sessions, time_from, time_to, near_x, near_y, radius) -> PlaceFilter | None:
@@ -71,6 +74,9 @@ async def query(
                                    "pose; default 1 where the database keeps place scans, else 0 (no pose)."),
     preview: int = Query(0, ge=0, le=MAX_PREVIEW, description="Also return the sensor-frame x, y of this many of "
                          "the scan's points, evenly drawn (for drawing it; 0: none)."),
+    pose_method: Literal[POSE_METHODS] | None = Query(None, description="The kind of pose model the map-free pose "
+                                                      "must come from; refused (409) where the database's is "
+                                                      "another or it has none."),
 ) -> QueryResult:
     settings = settings_of(request)
     top_n = top_n or settings.default_top_n
@@ -89,9 +95,13 @@ async def query(
         if verify_top is None:
             verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
         pose_model = databases.pose_model(name, database)
+        try:
+            check_pose_method(pose_model, pose_method)
+        except AprError as error:
+            raise Conflict(f"database {name!r}: {error}") from None
         if len(window.scans) > 1:
             try:
-                check_window(pose_model, len(window.scans))
+                check_window(pose_model, len(window.scans), window.times)
             except AprError as error:
                 raise Unprocessable(f"database {name!r}: {error}") from None
         return await run_in_threadpool(_answer, name, database, batcher, window, settings, top_n, where,
@@ -102,19 +112,22 @@ async def query(
 class ScanWindowParts:
     scans: list[tuple[bytes, str | None, str]]  # (bytes, format or None, name) of each scan, the query's last
     odometry: np.ndarray | None  # (K, 4, 4) where earlier scans came
+    times: np.ndarray | None = None  # (K,) seconds, where the client sent them
 
 
 async def _window_parts(request: Request, format: str | None) -> ScanWindowParts:
-    """A multipart query: the scan (part `scan`), earlier scans of the same drive (parts `earlier`, oldest first)
-    and `odometry` (JSON: one pose per scan, the earlier ones first, each 4x4 or the 12 values of a KITTI line)."""
+    """A multipart query: the scan (part `scan`), earlier scans of the same drive (parts `earlier`, oldest first),
+    `odometry` (JSON: one pose per scan, the earlier ones first, each 4x4 or the 12 values of a KITTI line) and
+    optionally `times` (JSON: one time in seconds per scan, in the same order)."""
     try:
         form = await request.form(max_files=MAX_WINDOW_SCANS, max_fields=4)
     except HTTPException as error:  # what Starlette makes of the multipart parser's errors, e.g. too many files
-        raise MalformedScan(f"unreadable multipart body ({error.detail}); expected parts scan, earlier (repeatable) "
-                            f"and odometry, at most {MAX_WINDOW_SCANS} scans") from None
-    unknown = set(form.keys()) - {"scan", "earlier", "odometry"}
+        raise MalformedScan(f"unreadable multipart body ({error.detail}); expected parts scan, earlier (repeatable), "
+                            f"odometry and times, at most {MAX_WINDOW_SCANS} scans") from None
+    unknown = set(form.keys()) - {"scan", "earlier", "odometry", "times"}
     if unknown:
-        raise Unprocessable(f"unknown parts {sorted(unknown)}; expected scan, earlier (repeatable) and odometry")
+        raise Unprocessable(f"unknown parts {sorted(unknown)}; expected scan, earlier (repeatable), odometry and "
+                            "times")
     files = [(key, part) for wanted in ("earlier", "scan") for key, part in form.multi_items() if key == wanted]
     if len(form.getlist("scan")) != 1 or any(isinstance(part, str) for _, part in files):
         raise MalformedScan("a multipart query takes one file part named 'scan' and files named 'earlier'")
@@ -133,7 +146,16 @@ async def _window_parts(request: Request, format: str | None) -> ScanWindowParts
         except (ValueError, TypeError, AprError) as error:
             raise Unprocessable(f"odometry: {error}; expected a JSON list of {len(scans)} poses (4x4 or 12 values)") \
                 from None
-    return ScanWindowParts(scans, odometry if len(scans) > 1 else None)
+    times = form.get("times")
+    if times is not None:
+        if len(scans) == 1:
+            raise Unprocessable("times order the scans of a window; with the query scan alone, send none")
+        try:
+            times = np.asarray(json.loads(times), np.float64)
+        except (ValueError, TypeError) as error:
+            raise Unprocessable(f"times: {error}; expected a JSON list of {len(scans)} numbers (seconds, the "
+                                "earlier scans' first)") from None
+    return ScanWindowParts(scans, odometry if len(scans) > 1 else None, times)
 
 
 def _verified(located) -> PoseEstimate | None:
