@@ -18,7 +18,7 @@ Per world and encoder:
 An encoder that re-ranks ranks as a database query does: its RERANK_CANDIDATES cosine candidates re-ranked by
 its own distance (`scancontext`: the column-shift distance, as its reference; `bspr`: its match maps);
 `ringkey` is ScanContext's ring key alone by cosine, and `logpr` ranks by cosine. An encoder is NAME
-(bundled weights) or NAME=CHECKPOINT_FOLDER.
+(bundled weights) or NAME=CHECKPOINT_FOLDER, either followed by encoder options, e.g. `scancontext,fov_deg=70.4`.
 
     .venv/bin/python benchmarks/accuracy.py --worlds var/sim/heldout/* --encoders scancontext bspr logpr --hku
     .venv/bin/python benchmarks/accuracy.py --frames 300 --encoders scancontext ringkey --hku
@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lidarplace.clients.options import encoder_options
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.scoring import Session, evaluate_session_pairs, evaluate_within_sequence
@@ -55,9 +56,10 @@ class Ranker:
     """An encoder and whether it re-ranks candidates with its payloads."""
 
     def __init__(self, spec: str):
-        name, _, checkpoint = spec.partition("=")
+        head, *options = spec.split(",")
+        name, _, checkpoint = head.partition("=")
         self.spec = spec
-        self.encoder = get_encoder("scancontext" if name == "ringkey" else name,
+        self.encoder = get_encoder("scancontext" if name == "ringkey" else name, **encoder_options(options),
                                    **({"checkpoint": checkpoint} if checkpoint else {}))
         self.reranks = self.encoder.reranks and name != "ringkey"
 

@@ -14,6 +14,14 @@ Yaw convention: a best shift s means query[:, k] ~ candidate[:, k - s], so a fea
 sits at candidate azimuth a - s * 360 / sectors. The reported yaw is that rotation:
 candidate_R_query = Rz(yaw), yaw = -s * 2 pi / sectors wrapped to [-pi, pi). Rotating the query's points by
 Rz(yaw) aligns them with the candidate's. (The reference reports s * sector angle, i.e. -yaw.)
+
+A sensor that sees only ahead (`fov_deg` < 360, e.g. 70.4 for a Livox Avia) gets its sectors across its field
+of view instead of all around (sector = floor((azimuth + fov / 2) / fov * sectors), azimuth in (-180, 180],
+points outside dropped), so that all of them hold points: on a 360-degree grid a Livox fills 12 of 60. The
+shifts are then not circular: every shift of up to half the field of view is tried, a column shifted out of
+view is empty, and the distance is 1 - the sum of column cosines over the query's non-empty columns, so
+that a view seen only in part scores as far as the part it misses. With 360 nothing changes, and the option
+is left out of the config (the identity of databases built before it stays the same).
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ class ScanContext(Encoder):
         max_range: float = 80.0,
         mounting_height: float = 2.0,
         search_ratio: float = 0.1,
+        fov_deg: float = 360.0,
     ):
         if int(rings) != rings or rings < 1 or int(sectors) != sectors or sectors < 1:
             raise EncoderError(f"rings and sectors must be positive integers, got {rings} and {sectors}")
@@ -49,10 +58,14 @@ class ScanContext(Encoder):
             raise EncoderError(f"max_range must be positive metres, got {max_range}")
         if not 0 <= search_ratio <= 1:
             raise EncoderError(f"search_ratio must be in [0, 1], got {search_ratio}")
+        if not 0 < fov_deg <= 360:
+            raise EncoderError(f"fov_deg must be in (0, 360] degrees of azimuth, got {fov_deg}")
         super().__init__(
             {"rings": int(rings), "sectors": int(sectors), "max_range": float(max_range),
-             "mounting_height": float(mounting_height), "search_ratio": float(search_ratio)}
+             "mounting_height": float(mounting_height), "search_ratio": float(search_ratio),
+             **({"fov_deg": float(fov_deg)} if fov_deg < 360 else {})}
         )
+        self.fov_deg = float(fov_deg)
         self.rings = int(rings)
         self.sectors = int(sectors)
         self.max_range = float(max_range)
@@ -76,9 +89,15 @@ class ScanContext(Encoder):
         distance = np.hypot(xyz[:, 0], xyz[:, 1])
         keep = distance <= self.max_range
         xyz, distance = xyz[keep], distance[keep]
-        azimuth = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) % 360.0
+        azimuth = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
+        if self.fov_deg < 360:
+            keep = np.abs(azimuth) <= self.fov_deg / 2
+            xyz, distance = xyz[keep], distance[keep]
+            sector = np.clip(np.floor((azimuth[keep] / self.fov_deg + 0.5) * self.sectors), 0,
+                             self.sectors - 1).astype(np.int64)
+        else:
+            sector = np.clip(np.ceil(azimuth % 360.0 / 360.0 * self.sectors), 1, self.sectors).astype(np.int64) - 1
         ring = np.clip(np.ceil(distance / self.max_range * self.rings), 1, self.rings).astype(np.int64) - 1
-        sector = np.clip(np.ceil(azimuth / 360.0 * self.sectors), 1, self.sectors).astype(np.int64) - 1
         bins = np.full(self.rings * self.sectors, -np.inf, dtype=np.float32)
         np.maximum.at(bins, ring * self.sectors + sector, xyz[:, 2] + self.mounting_height)
         bins[np.isneginf(bins)] = 0.0
@@ -107,6 +126,8 @@ class ScanContext(Encoder):
                 f"expected one query matrix and a stack of candidate matrices, "
                 f"got shapes {query.shape} and {candidates.shape}"
             )
+        if self.fov_deg < 360:
+            return self._rerank_in_view(query, candidates)
         # fast shift from sector keys: the shift of each candidate's key closest (L2) to the query's
         query_key = query.mean(axis=0)
         shifted_keys = candidates.mean(axis=1)[:, self._shift_columns]  # (C, shifts, sectors)
@@ -127,4 +148,21 @@ class ScanContext(Encoder):
         best = distance.argmin(axis=1)
         best_shift = shifts[rows, best]
         yaw = wrap_angle(-best_shift * 2.0 * np.pi / self.sectors)
+        return Reranked(distances=distance[rows, best], yaws=yaw)
+
+    def _rerank_in_view(self, query: np.ndarray, candidates: np.ndarray) -> Reranked:
+        """`rerank` for a field of view short of 360 degrees: every shift up to half of it, not circular."""
+        shifts = np.arange(-(self.sectors // 2), self.sectors // 2 + 1)
+        columns = np.arange(self.sectors)[None, :] - shifts[:, None]  # (W, sectors): candidate column k - s
+        inside = (columns >= 0) & (columns < self.sectors)
+        shifted = candidates[:, :, np.clip(columns, 0, self.sectors - 1)] * inside  # (C, rings, W, sectors)
+        dots = np.einsum("rk,crwk->cwk", query, shifted)
+        query_norms = np.linalg.norm(query, axis=0)
+        norms = query_norms[None, None, :] * np.linalg.norm(shifted, axis=1)
+        valid = norms > 0
+        similarity = np.where(valid, dots / np.where(valid, norms, 1.0), 0.0).sum(axis=2)
+        distance = 1.0 - similarity / max(int((query_norms > 0).sum()), 1)  # (C, W)
+        best = distance.argmin(axis=1)
+        rows = np.arange(len(candidates))
+        yaw = wrap_angle(-shifts[best] * np.radians(self.fov_deg) / self.sectors)
         return Reranked(distances=distance[rows, best], yaws=yaw)

@@ -120,3 +120,21 @@ def test_registering_an_encoder():
     assert get_encoder("test-small-scancontext", sectors=12).config == {**ScanContext(rings=5, sectors=12).config}
     with pytest.raises(EncoderError, match="registered already"):
         register_encoder("scancontext", ScanContext)
+
+
+def test_a_narrow_field_of_view_gets_its_sectors_across_the_view():
+    from lidarplace.scans.sequence import open_sequence
+
+    livox = open_sequence(REAL / "hku_1").read(100).points  # Livox Avia, 70.4 deg across
+    all_around, in_view = ScanContext(), ScanContext(fov_deg=70.4)
+    assert (all_around.context(livox).any(axis=0)).sum() <= 13
+    assert (in_view.context(livox).any(axis=0)).sum() >= 55
+    assert "fov_deg" not in all_around.config and in_view.config["fov_deg"] == 70.4
+    assert in_view.config_hash != all_around.config_hash
+    turned = rotate_yaw(livox, np.radians(10.0))  # query = Rz(10 deg) candidate: 10 deg of the view is lost
+    result = in_view.rerank(in_view.describe(turned).payload, in_view.describe(livox).payload[None])
+    assert abs(np.degrees(result.yaws[0]) + 10.0) <= 1.5  # candidate_R_query = Rz(-10 deg), to a sector
+    assert result.distances[0] < in_view.rerank(in_view.describe(turned).payload, in_view.describe(
+        open_sequence(REAL / "hku_1").read(20).points).payload[None]).distances[0]
+    with pytest.raises(EncoderError, match=r"fov_deg must be in \(0, 360\]"):
+        ScanContext(fov_deg=0)
