@@ -8,13 +8,13 @@ from pathlib import Path
 import typer
 from tqdm import tqdm
 
-from lidarplace.clients.errors import INPUT_ERRORS
+from lidarplace.clients.errors import INPUT_ERRORS, UsageError
 from lidarplace.clients.options import encoder_options
 from lidarplace.index.build import build_database
 from lidarplace.index.errors import DatabaseError
 from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError, get_encoder
 
-BUILD_ERRORS = (DatabaseError, EncoderError, *INPUT_ERRORS)
+BUILD_ERRORS = (DatabaseError, EncoderError, UsageError, *INPUT_ERRORS)
 
 
 def build(
@@ -29,9 +29,15 @@ def build(
                                 "where it has one (bspr's match maps, ScanContext's column shifts); --no-rerank "
                                 "ranks by the descriptors' cosine alone (better for a bspr fine-tuned on a "
                                 "narrow-field drive: docs/encoders.md)."),
+    ray: str = typer.Option(None, help="Encode on a Ray cluster: 'local' (start one here), 'auto' or HOST:PORT "
+                                       "of a running head (docs/scale.md)."),
+    ray_workers: int = typer.Option(None, min=1, help="With --ray: encoders, one CPU each (default: the "
+                                                      "cluster's CPUs)."),
 ) -> None:
     """Encode a sequence into a place database, in batches; a rerun continues where the last one stopped."""
     try:
+        if ray_workers is not None and ray is None:
+            raise UsageError("--ray-workers sets the workers of --ray; pass --ray local, auto or HOST:PORT too")
         chosen = get_encoder(encoder, **encoder_options(option))
         with tqdm(desc="build", unit="frame", disable=None) as bar:
 
@@ -40,7 +46,7 @@ def build(
                 bar.update(frames)
 
             result = build_database(sequence, db, chosen, every=every, batch_size=batch_size, session=session,
-                                    progress=advance, rerank=rerank)
+                                    progress=advance, rerank=rerank, ray=ray, workers=ray_workers)
     except BUILD_ERRORS as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from None

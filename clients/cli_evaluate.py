@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from lidarplace.clients.errors import INPUT_ERRORS
+from lidarplace.clients.errors import INPUT_ERRORS, UsageError
 from lidarplace.clients.options import encoder_options
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.groundtruth import (
@@ -22,20 +22,17 @@ from lidarplace.evaluation.protocols import PRESETS, Protocol, ProtocolError, ge
 from lidarplace.evaluation.report import build_manifest, file_sha256, summary_lines, write_report
 from lidarplace.evaluation.retrieval import RetrievalError, Search
 from lidarplace.evaluation.scoring import EvaluationError, Session, evaluate_session_pairs, evaluate_within_sequence
+from lidarplace.index.cluster import ClusterError
 from lidarplace.models.encoder import EncoderError, get_encoder
 from lidarplace.scans.poses import read_kitti_poses, read_times
 from lidarplace.scans.sequence import Sequence, SequenceError, open_sequence
 
 EVALUATION_ERRORS = (ProtocolError, GroundTruthError, EvaluationError, RetrievalError, EncoderError,
-                     SequenceError, *INPUT_ERRORS)
+                     SequenceError, ClusterError, *INPUT_ERRORS)
 
 PROTOCOL_HELP = f"Protocol preset: {', '.join(PRESETS)}."
 SET_HELP = "Override a protocol field, e.g. --set positive_radius=5 (repeatable)."
 PERIOD_HELP = "Seconds between frames, for sequences without times.txt (KITTI: 0.10363)."
-
-
-class UsageError(ValueError):
-    """Options that do not make one evaluation."""
 
 
 @contextmanager
@@ -153,6 +150,10 @@ def evaluate(
     session_descriptors: list[Path] = typer.Option([], help="Descriptors of each --session, in order."),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     frame_period: float = typer.Option(None, help=PERIOD_HELP),
+    ray: str = typer.Option(None, help="With --encoder: encode on a Ray cluster: 'local', 'auto' or HOST:PORT "
+                                       "(docs/scale.md)."),
+    ray_workers: int = typer.Option(None, min=1, help="With --ray: encoders, one CPU each (default: the "
+                                                      "cluster's CPUs)."),
 ) -> None:
     """Score descriptors (from an encoder or from .npy files) with a benchmark protocol and write a report."""
     with _exit_on_bad_input():
@@ -165,6 +166,10 @@ def evaluate(
                              "with --query-descriptors, or --session-descriptors)")
         if rerank and encoder is None:
             raise UsageError("--rerank needs --encoder: descriptor files carry no payloads to re-rank")
+        if (ray is not None or ray_workers is not None) and encoder is None:
+            raise UsageError("--ray encodes with --encoder; descriptor files need no encoding")
+        if ray_workers is not None and ray is None:
+            raise UsageError("--ray-workers sets the workers of --ray; pass --ray local, auto or HOST:PORT too")
         sequences = [open_sequence(path) for path in paths]
         if len({s.name for s in sequences}) != len(sequences):
             raise UsageError(f"sessions need distinct folder names, got {[s.name for s in sequences]}")
@@ -173,7 +178,7 @@ def evaluate(
             raise UsageError(f"encoder {encoder!r} has no exact distance of its own; drop --rerank")
         out.mkdir(parents=True, exist_ok=True)
         if model is not None:
-            encoded = {s.name: encode_sequence(model, s, rerank) for s in sequences}
+            encoded = {s.name: encode_sequence(model, s, rerank, ray=ray, workers=ray_workers) for s in sequences}
             vectors = [encoded[s.name][0] for s in sequences]
             for s, vector in zip(sequences, vectors, strict=True):
                 np.save(out / f"descriptors_{s.name}.npy", vector)

@@ -10,7 +10,7 @@ import numpy as np
 import typer
 from tqdm import tqdm
 
-from lidarplace.clients.errors import INPUT_ERRORS
+from lidarplace.clients.errors import INPUT_ERRORS, UsageError
 from lidarplace.clients.options import encoder_options
 from lidarplace.models.encoder import DEFAULT_ENCODER
 
@@ -28,10 +28,6 @@ def _pose_errors() -> tuple[type[Exception], ...]:
     from lidarplace.models.encoder import EncoderError
 
     return AprError, DatabaseError, EncoderError, CalibrationError, VerificationError, *INPUT_ERRORS
-
-
-class UsageError(ValueError):
-    """Options that do not make one run."""
 
 
 @contextmanager

@@ -12,6 +12,10 @@ from lidarplace.scans.sensors import UnknownSensorError
 INPUT_ERRORS = (InputError, UnknownSensorError, FileNotFoundError, PermissionError)
 
 
+class UsageError(ValueError):
+    """Command-line options that do not go together."""
+
+
 @contextmanager
 def exit_on_input_error():
     try:

@@ -9,16 +9,30 @@ from lidarplace.evaluation.retrieval import Search, rerank_search
 from lidarplace.models.encoder import Encoder
 from lidarplace.scans.sequence import Sequence
 
+RAY_BATCH = 32  # frames a Ray task encodes
 
-def encode_sequence(encoder: Encoder, sequence: Sequence, keep_payloads: bool,
-                    progress: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Every frame's vector (F, dim) and, for re-ranking, its payloads stacked on axis 0."""
-    vectors, payloads = [], []
-    for index in tqdm(range(len(sequence)), desc=f"encoding {sequence.name}", unit="scan", disable=not progress):
-        description = encoder.describe(sequence.read(index).points)
-        vectors.append(description.vector)
-        payloads.append(description.payload)
-    return np.stack(vectors), np.stack(payloads) if keep_payloads else None
+
+def encode_sequence(encoder: Encoder, sequence: Sequence, keep_payloads: bool, progress: bool = True,
+                    ray: str | None = None, workers: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Every frame's vector (F, dim) and, for re-ranking, its payloads stacked on axis 0; with `ray` (a cluster
+    address, `lidarplace.index.cluster`), encoded by its `workers` in batches of RAY_BATCH frames."""
+    descriptions = []
+    with tqdm(total=len(sequence), desc=f"encoding {sequence.name}", unit="scan", disable=not progress) as bar:
+        if ray is None:
+            for index in range(len(sequence)):
+                descriptions.append(encoder.describe(sequence.read(index).points))
+                bar.update()
+        else:
+            from lidarplace.index.cluster import RayEncoding
+
+            batches = [list(range(start, min(start + RAY_BATCH, len(sequence))))
+                       for start in range(0, len(sequence), RAY_BATCH)]
+            with RayEncoding(encoder, sequence.path, ray, workers) as cluster:
+                for described in cluster.describe(batches):
+                    descriptions += described
+                    bar.update(len(described))
+    vectors = np.stack([d.vector for d in descriptions])
+    return vectors, np.stack([d.payload for d in descriptions]) if keep_payloads else None
 
 
 def encoder_search(encoder: Encoder, query: tuple, database: tuple, candidates: int) -> Search:

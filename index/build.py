@@ -1,12 +1,14 @@
 """Building a place database from a recorded sequence: in batches, one transaction each, resumable.
 
 Places are keyed by (session, frame): a rerun skips the frames stored already, so a build killed half way
-continues where it stopped and never stores a frame twice.
+continues where it stopped and never stores a frame twice. With `ray`, the batches are encoded by workers of a
+Ray cluster (`lidarplace.index.cluster`) and come back in order to this process, the one writer.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,10 +37,13 @@ def build_database(
     session: str | None = None,
     progress: Callable[[int, int], None] | None = None,
     rerank: bool = True,
+    ray: str | None = None,
+    workers: int | None = None,
 ) -> BuildResult:
     """Encode every `every`-th frame of the sequence into the database (created when missing, re-ranking its
     queries or not as `rerank` says; a database continued keeps its own choice and refuses the other).
-    `progress(n, total)` is called once with the frames stored already, then after each committed batch."""
+    `progress(n, total)` is called once with the frames stored already, then after each committed batch.
+    `ray`: the address of a Ray cluster ("local", "auto", "HOST:PORT") whose `workers` encode the batches."""
     if int(every) != every or every < 1:
         raise ValueError(f"every must be a positive integer, got {every}")
     if int(batch_size) != batch_size or batch_size < 1:
@@ -56,15 +61,21 @@ def build_database(
                                        ", or build a new database")
     else:
         database = PlaceDatabase.create(database_path, encoder, rerank=rerank)
-    with database:
+    with database, ExitStack() as stack:
         selected = range(0, len(sequence), every)
         stored = database.frames(session)
         todo = [frame for frame in selected if frame not in stored]
         if progress is not None:
             progress(len(selected) - len(todo), len(selected))
-        for start in range(0, len(todo), batch_size):
-            frames = todo[start:start + batch_size]
-            descriptions = encoder.describe_batch([sequence.read(frame).points for frame in frames])
+        batches = [todo[start:start + batch_size] for start in range(0, len(todo), batch_size)]
+        if ray is None:
+            described = (encoder.describe_batch([sequence.read(frame).points for frame in frames])
+                         for frames in batches)
+        else:
+            from lidarplace.index.cluster import RayEncoding
+
+            described = stack.enter_context(RayEncoding(encoder, sequence.path, ray, workers)).describe(batches)
+        for frames, descriptions in zip(batches, described, strict=True):
             database.add([
                 Place(
                     session=session, frame=frame, vector=description.vector, payload=description.payload,
