@@ -21,6 +21,12 @@ class Settings(BaseSettings):
     cors_origins: list[str] = Field([], description="Origins allowed by CORS; empty turns CORS off.")
     job_roots: list[Path] = Field([], description="Folders job sequence paths must lie in (default: DATA/sequences).")
     job_workers: int = Field(1, ge=1, description="Jobs that run at the same time, each in its own process.")
+    ray_address: str | None = Field(None, description="Ray cluster whose workers encode the scans of build and "
+                                    "evaluate jobs: 'auto' or HOST:PORT of a running head, 'local' for one "
+                                    "started by each job; none: a job encodes in its own process "
+                                    "(docs/scale.md).")
+    ray_workers: int | None = Field(None, ge=1, description="Encoders a job starts on the Ray cluster, one CPU "
+                                    "each (default: the cluster's CPUs).")
     demo: bool = Field(True, description="On first start (no DATA/databases yet), build the `demo` database.")
     search_threads: int = Field(1, ge=1, description="FAISS OpenMP threads; requests run in parallel threads "
                                                    "already, and more OpenMP threads per search made it 10x "

@@ -132,3 +132,23 @@ def test_build_and_evaluate_commands_on_ray(cluster, sequence, tmp_path):
     refused = runner.invoke(app, ["build", "--sequence", str(sequence), "--db", str(tmp_path / "db2"),
                                   "--ray-workers", "2"])
     assert refused.exit_code == 2 and "pass --ray local, auto or HOST:PORT" in refused.output
+
+
+def test_service_jobs_encode_on_the_configured_cluster(cluster, sequence, tmp_path):
+    from lidarplace.service.jobs.kinds import Context, run_build, run_evaluate
+    from lidarplace.service.schemas import BuildParams, EvaluateParams
+    from lidarplace.service.settings import Settings
+
+    answers, notes = [], []
+    for address in (None, "auto"):
+        settings = Settings(data=tmp_path / f"data-{address}", job_roots=[sequence.parent], ray_address=address,
+                            ray_workers=2 if address else None, demo=False)
+        (tmp_path / f"artifacts-{address}").mkdir()
+        context = Context(settings, tmp_path / f"artifacts-{address}", lambda fraction, note: notes.append(note))
+        built = run_build(BuildParams(sequence=str(sequence), database="route", encoder="scancontext"), context)
+        report = run_evaluate(EvaluateParams(protocol="kitti-logg3d", sequence=str(sequence), encoder="scancontext",
+                                             rerank=True, overrides={"time_exclusion": 0.5, "positive_radius": 12}),
+                              context)
+        answers.append((built, report["recall_at_1"], report["max_f1"]))
+        assert places(settings.databases_dir / "route") == places(tmp_path / "data-None/databases/route")
+    assert answers[0] == answers[1] and notes[-1] == f"encoded {FRAMES} of {FRAMES} frames"

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel
 
+from lidarplace.evaluation.encoding import encode_sequence
 from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.report import build_manifest, summary_lines, write_report
 from lidarplace.evaluation.retrieval import rerank_search
@@ -78,18 +79,11 @@ def run_build(params: BuildParams, context: Context) -> dict:
     path = context.settings.databases_dir / params.database
     created = not path.exists()
     result = build_database(sequence, path, encoder, every=params.every, batch_size=params.batch_size,
-                            session=params.session, progress=progress, rerank=params.rerank)
+                            session=params.session, progress=progress, rerank=params.rerank,
+                            ray=context.settings.ray_address, workers=context.settings.ray_workers)
     if created:
         remember(path, encoder.name, params.options, context.settings)
     return {"database": params.database, **asdict(result)}
-
-
-def _encode(encoder: Encoder, sequence: Sequence, progress: Callable[[int], None]) -> tuple[np.ndarray, list]:
-    descriptions = []
-    for index in range(len(sequence)):
-        descriptions.append(encoder.describe(sequence.read(index).points))
-        progress(index + 1)
-    return np.stack([d.vector for d in descriptions]), [d.payload for d in descriptions]
 
 
 def _times(sequence: Sequence, frame_period: float | None) -> np.ndarray:
@@ -120,14 +114,15 @@ def run_evaluate(params: EvaluateParams, context: Context) -> dict:
     total, encoded = sum(len(s) for s in sequences), []
     for sequence in sequences:
         done = sum(len(s) for s in sequences[:len(encoded)])
-        encoded.append(_encode(encoder, sequence, lambda n, done=done: context.progress(
-            0.95 * (done + n) / total, f"encoded {done + n} of {total} frames")))
+        encoded.append(encode_sequence(
+            encoder, sequence, params.rerank, progress=False, ray=context.settings.ray_address,
+            workers=context.settings.ray_workers, encoded=lambda n, done=done: context.progress(
+                0.95 * (done + n) / total, f"encoded {done + n} of {total} frames")))
     (query_vectors, query_payloads), (db_vectors, db_payloads) = encoded[-1], encoded[0]
     search = None
     if params.rerank:
         search = rerank_search(query_vectors, db_vectors, params.candidates,
-                               lambda row, rows: encoder.rerank(query_payloads[row],
-                                                                np.stack([db_payloads[i] for i in rows])).distances)
+                               lambda row, rows: encoder.rerank(query_payloads[row], db_payloads[rows]).distances)
     if within:
         result = evaluate_within_sequence(db_vectors, _poses(sequences[0]),
                                           _times(sequences[0], params.frame_period), protocol, search)
