@@ -29,6 +29,10 @@ def build(
                                 "where it has one (bspr's match maps, ScanContext's column shifts); --no-rerank "
                                 "ranks by the descriptors' cosine alone (better for a bspr fine-tuned on a "
                                 "narrow-field drive: docs/encoders.md)."),
+    index: str = typer.Option("faiss", help="Where a new database keeps its vectors: faiss (in the database's "
+                                            "folder, the default) or milvus (a collection at --milvus-uri)."),
+    milvus_uri: str = typer.Option(None, help="With --index milvus: a Milvus server (http://HOST:19530) or a "
+                                              "milvus-lite file (*.db; docs/scale.md)."),
     ray: str = typer.Option(None, help="Encode on a Ray cluster: 'local' (start one here), 'auto' or HOST:PORT "
                                        "of a running head (docs/scale.md)."),
     ray_workers: int = typer.Option(None, min=1, help="With --ray: encoders, one CPU each (default: the "
@@ -36,6 +40,10 @@ def build(
 ) -> None:
     """Encode a sequence into a place database, in batches; a rerun continues where the last one stopped."""
     try:
+        if index not in ("faiss", "milvus"):
+            raise UsageError(f"--index {index!r}: expected faiss or milvus")
+        if (index == "milvus") != (milvus_uri is not None):
+            raise UsageError("--index milvus needs --milvus-uri URI, and --milvus-uri goes with --index milvus")
         if ray_workers is not None and ray is None:
             raise UsageError("--ray-workers sets the workers of --ray; pass --ray local, auto or HOST:PORT too")
         chosen = get_encoder(encoder, **encoder_options(option))
@@ -46,7 +54,8 @@ def build(
                 bar.update(frames)
 
             result = build_database(sequence, db, chosen, every=every, batch_size=batch_size, session=session,
-                                    progress=advance, rerank=rerank, ray=ray, workers=ray_workers)
+                                    progress=advance, rerank=rerank, ray=ray, workers=ray_workers,
+                                    milvus_uri=milvus_uri)
     except BUILD_ERRORS as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from None

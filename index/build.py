@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lidarplace.index.database import PlaceDatabase
-from lidarplace.index.errors import RankingMismatchError
+from lidarplace.index.errors import DatabaseError, RankingMismatchError
 from lidarplace.index.store import Place
 from lidarplace.models.encoder import Encoder
 from lidarplace.scans.sequence import open_sequence
@@ -39,11 +39,13 @@ def build_database(
     rerank: bool = True,
     ray: str | None = None,
     workers: int | None = None,
+    milvus_uri: str | None = None,
 ) -> BuildResult:
     """Encode every `every`-th frame of the sequence into the database (created when missing, re-ranking its
     queries or not as `rerank` says; a database continued keeps its own choice and refuses the other).
     `progress(n, total)` is called once with the frames stored already, then after each committed batch.
-    `ray`: the address of a Ray cluster ("local", "auto", "HOST:PORT") whose `workers` encode the batches."""
+    `ray`: the address of a Ray cluster ("local", "auto", "HOST:PORT") whose `workers` encode the batches.
+    `milvus_uri`: a new database keeps its vectors in a Milvus collection there (`lidarplace.index.milvus`)."""
     if int(every) != every or every < 1:
         raise ValueError(f"every must be a positive integer, got {every}")
     if int(batch_size) != batch_size or batch_size < 1:
@@ -53,6 +55,12 @@ def build_database(
     database_path = Path(database_path)
     if database_path.exists() and any(database_path.iterdir()):
         database = PlaceDatabase.open(database_path, encoder=encoder, writable=True)
+        stored_in = database.manifest.get("index", {}).get("uri")
+        if milvus_uri is not None and milvus_uri != stored_in:
+            database.close()
+            kept = f"in Milvus at {stored_in}" if stored_in else "in its own FAISS index"
+            raise DatabaseError(f"{database_path}: keeps its vectors {kept}; continue it without another "
+                                "--milvus-uri, or build a new database")
         if database.reranks != rerank:
             database.close()
             raise RankingMismatchError(f"{database_path}: ranks its queries "
@@ -60,7 +68,7 @@ def build_database(
                                        f"with rerank {'on (the default)' if database.reranks else 'off (--no-rerank)'}"
                                        ", or build a new database")
     else:
-        database = PlaceDatabase.create(database_path, encoder, rerank=rerank)
+        database = PlaceDatabase.create(database_path, encoder, rerank=rerank, milvus_uri=milvus_uri)
     with database, ExitStack() as stack:
         selected = range(0, len(sequence), every)
         stored = database.frames(session)

@@ -94,13 +94,20 @@ class PlaceDatabase:
         self._snapshot_generation = -1
         self._closed = False
         self._inode = sqlite_inode(path)
+        self._milvus = None
         if self._lock is not None:
             self._lock.acquire()
         try:
             self._check_schema()
-            if writable:
-                vectors.remove_leftover_temporaries(path)
-            self._load_snapshot()
+            milvus = manifest.get("index", {})
+            if milvus.get("kind") == "milvus":
+                from lidarplace.index.milvus import MilvusVectors
+
+                self._milvus = MilvusVectors(milvus["uri"], milvus["collection"], self.dim, writable)
+            else:
+                if writable:
+                    vectors.remove_leftover_temporaries(path)
+                self._load_snapshot()
             self.refresh()
         except BaseException:
             self._release()
@@ -113,12 +120,22 @@ class PlaceDatabase:
     # ---- opening -------------------------------------------------------------------------------------
 
     @classmethod
-    def create(cls, path: str | Path, encoder: Encoder | dict[str, Any], rerank: bool = True) -> PlaceDatabase:
+    def create(cls, path: str | Path, encoder: Encoder | dict[str, Any], rerank: bool = True,
+               milvus_uri: str | None = None) -> PlaceDatabase:
         """A new, empty database for `encoder`, opened for writing. The folder appears whole or not at all.
         `rerank=False` ranks its queries by the descriptors' cosine alone even where the encoder has an exact
-        distance of its own."""
+        distance of its own. `milvus_uri`: keep the vectors in a new collection there (`lidarplace.index.milvus`)
+        instead of an in-process FAISS index."""
         path = Path(path)
         manifest = {"format": FORMAT, "encoder": _identity(encoder), "rerank": bool(rerank)}
+        collection = None
+        if milvus_uri is not None:
+            from lidarplace.index.milvus import MilvusVectors, collection_name
+
+            if path.exists() and (not path.is_dir() or any(path.iterdir())):  # before a collection is made for it
+                raise DatabaseExistsError(f"{path}: exists and is not empty; expected a new or empty folder")
+            collection = MilvusVectors.create(milvus_uri, collection_name(path.name), manifest["encoder"]["dim"])
+            manifest["index"] = {"kind": "milvus", "uri": milvus_uri, "collection": collection.collection}
 
         def fill(staging: Path) -> None:
             connection = store.connect(staging / SQLITE)
@@ -126,7 +143,15 @@ class PlaceDatabase:
             connection.close()
             write_atomic(staging / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True).encode())
 
-        _publish_folder(path, fill)
+        try:
+            _publish_folder(path, fill)
+        except BaseException:
+            if collection is not None:
+                collection.drop()
+            raise
+        finally:
+            if collection is not None:
+                collection.close()
         return cls(path, manifest, writable=True)
 
     @classmethod
@@ -227,7 +252,7 @@ class PlaceDatabase:
 
     @property
     def index_kind(self) -> str:
-        return vectors.kind_of(self._index)
+        return "milvus" if self._milvus is not None else vectors.kind_of(self._index)
 
     def refresh(self) -> None:
         """Bring the in-memory index up to date with SQLite (other processes' writes)."""
@@ -240,6 +265,10 @@ class PlaceDatabase:
             return
         with self._index_lock.writing():
             if self._generation >= target:
+                return
+            if self._milvus is not None:  # the writer brings the shared collection up to date; readers read it
+                self._milvus.catch_up(connection, target)
+                self._generation = target
                 return
             changed, ids, new_vectors = store.vectors_since(connection, self._generation, self.dim)
             if len(changed):
@@ -257,7 +286,10 @@ class PlaceDatabase:
         return vectors.build_index(self.dim, all_vectors, ids, kind=kind)
 
     def reindex(self) -> None:
-        """Rebuild the in-memory index from SQLite with the kind its size calls for (e.g. to retrain IVF)."""
+        """Rebuild the in-memory index from SQLite with the kind its size calls for (e.g. to retrain IVF); a
+        Milvus collection keeps its own index."""
+        if self._milvus is not None:
+            return
         with self._read_transaction() as connection, self._index_lock.writing():
             self._index = self._rebuilt(connection)
             self._generation = store.generation(connection)
@@ -308,18 +340,27 @@ class PlaceDatabase:
 
         self._write(work)
 
+    def drop_collection(self) -> None:
+        """Drop the Milvus collection of a Milvus-backed database (the writer, deleting it)."""
+        if not self.writable or self._milvus is None:
+            raise ReadOnlyError(f"{self.path}: only the writer of a Milvus-backed database drops its collection")
+        self._milvus.drop()
+
     def flush(self) -> None:
         """Write the FAISS snapshot if SQLite has moved past the last one."""
         if not self.writable:
             raise ReadOnlyError(f"{self.path}: opened read-only; only the writer writes FAISS snapshots")
         self.refresh()
+        if self._milvus is not None:
+            return
         with self._index_lock.reading():
             if self._snapshot_generation != self._generation:
                 vectors.write_snapshot(self.path, self._index, self._generation)
                 self._snapshot_generation = self._generation
 
     def snapshot(self, destination: str | Path) -> Path:
-        """A consistent copy of the database in `destination` (new or empty), for `restore`."""
+        """A consistent copy of the database in `destination` (new or empty), for `restore`. A copy of a
+        Milvus-backed database is an embedded one: its vectors are indexed from SQLite when it is opened."""
         destination = Path(destination)
         if destination.exists() and any(destination.iterdir()):
             raise DatabaseExistsError(f"{destination}: exists and is not empty; expected a new or empty folder")
@@ -331,9 +372,10 @@ class PlaceDatabase:
         finally:
             copy.close()
         with self._index_lock.reading():
-            if self._generation <= copied_generation:  # an older index is caught up on open; a newer is not
-                vectors.write_snapshot(destination, self._index, self._generation)
-        write_atomic(destination / MANIFEST, json.dumps(self.manifest, indent=2, sort_keys=True).encode())
+            if self._milvus is None and self._generation <= copied_generation:  # an older index is caught up
+                vectors.write_snapshot(destination, self._index, self._generation)  # on open; a newer is not
+        manifest = {key: value for key, value in self.manifest.items() if key != "index"}
+        write_atomic(destination / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True).encode())
         return destination
 
     def close(self) -> None:
@@ -348,6 +390,8 @@ class PlaceDatabase:
 
     def _release(self) -> None:
         self._closed = True
+        if self._milvus is not None:
+            self._milvus.close()
         with self._connections_mutex:
             for connection in self._connections:
                 connection.close()
@@ -421,6 +465,9 @@ class PlaceDatabase:
             with self._read_transaction() as connection:
                 target = store.generation(connection)
                 self._catch_up(connection, target)
+                if self._milvus is not None:
+                    scores, ids, places = self._search_milvus(connection, queries, fetch, where)
+                    break
                 with self._index_lock.reading():
                     if self._generation != target:  # another thread moved the index past our transaction
                         continue
@@ -449,6 +496,23 @@ class PlaceDatabase:
                 for j in order
             ])
         return results
+
+    def _search_milvus(self, connection: sqlite3.Connection, queries: np.ndarray, fetch: int,
+                       where: PlaceFilter | None) -> tuple[np.ndarray, np.ndarray, dict[int, Place]]:
+        """The collection's top `fetch` of each query among the places this transaction sees: a place deleted
+        in SQLite but still in the collection (its writer's update not yet there) is left out, and the search
+        repeated deeper until `fetch` remain or the collection has no more."""
+        limit = fetch
+        while True:
+            scores, ids = self._milvus.search(queries, limit, where)
+            places = store.fetch(connection, ids[ids >= 0])
+            kept = (ids >= 0) & np.isin(ids, np.fromiter(places, np.int64, len(places)))
+            exhausted = (ids >= 0).sum(axis=1) < limit
+            if np.all((kept.sum(axis=1) >= fetch) | exhausted):
+                order = np.argsort(~kept, axis=1, kind="stable")[:, :fetch]  # kept first, in rank order
+                ids = np.where(np.take_along_axis(kept, order, 1), np.take_along_axis(ids, order, 1), -1)
+                return np.take_along_axis(scores, order, 1), ids, places
+            limit *= 2
 
     def search_descriptions(
         self, encoder: Encoder, descriptions: Sequence[Description], k: int = 10, where: PlaceFilter | None = None

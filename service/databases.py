@@ -17,7 +17,7 @@ from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Encoder
 from lidarplace.service.batching import EncodeBatcher
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
-from lidarplace.service.errors import Conflict, NotFound
+from lidarplace.service.errors import Conflict, NotFound, Unprocessable
 from lidarplace.service.schemas import NAME_PATTERN
 from lidarplace.service.settings import Settings
 
@@ -160,11 +160,14 @@ class Databases:
                 self._pose_models[name] = (stamp, model)
             return model
 
-    def create(self, name: str, encoder_name: str, options: dict, settings: Settings) -> None:
+    def create(self, name: str, encoder_name: str, options: dict, settings: Settings, index: str = "faiss") -> None:
         path = self.path(name)
         if path.exists():
             raise Conflict(f"a database {name!r} exists already; delete it first or choose another name")
-        PlaceDatabase.create(path, new_encoder(encoder_name, options, settings)).close()
+        if index == "milvus" and settings.milvus_uri is None:
+            raise Unprocessable("index 'milvus' needs a Milvus server: this service has none (setting milvus_uri)")
+        PlaceDatabase.create(path, new_encoder(encoder_name, options, settings),
+                             milvus_uri=settings.milvus_uri if index == "milvus" else None).close()
         remember(path, encoder_name, options, settings)
 
     @contextmanager
@@ -184,7 +187,9 @@ class Databases:
             raise NotFound(f"no database {name!r}")
         trash = path.with_name(f".{name}.deleted")
         shutil.rmtree(trash, ignore_errors=True)  # left by a deletion that a crash interrupted
-        with self.writer(name):
+        with self.writer(name) as database:
+            if database.index_kind == "milvus":  # refused (503) while Milvus is down: nothing is deleted then
+                database.drop_collection()
             path.rename(trash)  # gone for every reader at once
         with self._mutex:
             handle = self._readers.pop(name, None)

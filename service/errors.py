@@ -1,5 +1,5 @@
-"""The error model: every refusal is a 4xx with a JSON body {"error": kind, "detail": what was wrong and what
-was expected}; a 500 is a bug."""
+"""The error model: every refusal is a 4xx (a 503 where the service, or a Milvus server it uses, cannot answer
+now) with a JSON body {"error": kind, "detail": what was wrong and what was expected}; a 500 is a bug."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from lidarplace.index.errors import (
     RankingMismatchError,
     WriterBusyError,
 )
+from lidarplace.index.milvus import MilvusError
 from lidarplace.models.encoder import EncoderError
 from lidarplace.scans.errors import InputError
 
@@ -62,6 +63,13 @@ class Unprocessable(ApiError):
     status, kind = 422, "invalid_request"
 
 
+class Unavailable(ApiError):
+    """A service this one depends on (a Milvus server) does not answer."""
+
+    status, kind = 503, "unavailable"
+    retry_after_s = 5
+
+
 def error_body(kind: str, detail) -> dict:
     return {"error": kind, "detail": detail}
 
@@ -86,6 +94,7 @@ TRANSLATED: list[tuple[type[Exception], type[ApiError]]] = [
     (ProtocolError, Unprocessable),
     (GroundTruthError, Unprocessable),
     (EvaluationError, Unprocessable),
+    (MilvusError, Unavailable),
 ]
 
 

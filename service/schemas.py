@@ -17,6 +17,8 @@ class DatabaseCreate(BaseModel):
     name: str = Field(pattern=NAME_PATTERN, description="Letters, digits, '_', '.', '-'; at most 64.")
     encoder: str = Field(DEFAULT_ENCODER, description="A registered encoder (GET /v1/encoders).")
     options: dict[str, Any] = Field({}, description="The encoder's config fields.")
+    index: Literal["faiss", "milvus"] = Field("faiss", description="Where the vectors live: the database's own FAISS "
+                                              "index, or a collection at the service's milvus_uri.")
 
 
 class EncoderIdentity(BaseModel):

@@ -25,6 +25,9 @@ class Settings(BaseSettings):
                                     "evaluate jobs: 'auto' or HOST:PORT of a running head, 'local' for one "
                                     "started by each job; none: a job encodes in its own process "
                                     "(docs/scale.md).")
+    milvus_uri: str | None = Field(None, description="Milvus server (http://HOST:19530) or milvus-lite file "
+                                   "where databases created with index 'milvus' keep their vectors; none: such "
+                                   "databases are refused (docs/scale.md).")
     ray_workers: int | None = Field(None, ge=1, description="Encoders a job starts on the Ray cluster, one CPU "
                                     "each (default: the cluster's CPUs).")
     demo: bool = Field(True, description="On first start (no DATA/databases yet), build the `demo` database.")
