@@ -23,7 +23,11 @@ COPY evaluation evaluation
 COPY training training
 COPY service service
 COPY clients clients
-RUN pip install --no-cache-dir .
+# EXTRAS="[scale]" adds Ray and the Milvus client (the compose file's "scale" profile); the project itself is
+# what is installed, its dependencies' versions bounded in pyproject.toml
+ARG EXTRAS=""
+# hadolint ignore=DL3013
+RUN pip install --no-cache-dir ".${EXTRAS}"
 
 ENV LIDARPLACE_DATA=/data
 RUN mkdir /data && chown lidarplace:lidarplace /data

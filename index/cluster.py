@@ -8,8 +8,8 @@ dies is restarted and its batch sent again (`MAX_RETRIES`); the caller writes wh
 stored once whichever worker encoded it.
 
 `address`: "local" starts a cluster in this process with `workers` CPUs (and stops it on `close`); "auto" or
-"HOST:PORT" joins a running one (`ray start --head` on the head node), where every node must read the sequence
-at the same path.
+"HOST:PORT" joins a running one (`ray start --head` on the head node) from one of its nodes, "ray://HOST:10001"
+from outside it (Ray Client); every node must read the sequence at the same path.
 """
 
 from __future__ import annotations

@@ -36,3 +36,21 @@ def test_dockerfile_copies_every_installed_folder():
     text = (DOCKER / "Dockerfile").read_text()
     missing = [folder for folder in folders if f"COPY {folder} {folder}\n" not in text]
     assert not missing, f"docker/Dockerfile does not copy {missing}"
+
+
+def test_the_scale_profile_wires_the_service_to_ray_and_milvus():
+    import yaml
+
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    services = compose["services"]
+    scaled = {name for name, service in services.items() if service.get("profiles") == ["scale"]}
+    assert scaled == {"lidarplace-scaled", "ray-head", "milvus"} and "profiles" not in services["lidarplace"]
+    environment = services["lidarplace-scaled"]["environment"]
+    assert environment["LIDARPLACE_RAY_ADDRESS"] == "ray://ray-head:10001"
+    assert environment["LIDARPLACE_MILVUS_URI"] == "http://milvus:19530"
+    assert "10001" in services["ray-head"]["command"]
+    for name in ("lidarplace-scaled", "ray-head"):  # one image with the scale extra, the sequences on one volume
+        assert services[name]["build"]["args"]["EXTRAS"] == "[scale]"
+        assert "lidarplace-data:/data" in services[name]["volumes"]
+    assert (DOCKER / services["milvus"]["volumes"][1].split(":")[0]).is_file()
+    assert 'ARG EXTRAS=""' in (DOCKER / "Dockerfile").read_text()
