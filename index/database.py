@@ -5,6 +5,10 @@
     vectors-g<generation>.faiss FAISS snapshot of generation <generation> (see `lidarplace.index.vectors`)
     writer.lock                 flock held by the one writer
 
+A database created with `milvus_uri` keeps its vectors in a Milvus collection instead of FAISS snapshots (the
+manifest's `index`; `lidarplace.index.milvus`); everything else below holds for it too, except that its
+searches see the collection as its writer last updated it.
+
 Durability: a write is acknowledged when its SQLite transaction has committed. The FAISS file is only a
 snapshot, written by `flush` / `close` / `snapshot`; whoever opens the database loads the newest snapshot
 not newer than SQLite and replays the rows written after it (all of them when there is none).
