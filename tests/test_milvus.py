@@ -1,6 +1,8 @@
 """A place database whose vectors live in a Milvus collection (an embedded milvus-lite file): the answers of the
 FAISS database, filters as Milvus expressions, readers beside the writer, and a writer that died mid-update."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -200,3 +202,45 @@ def test_build_command_with_a_milvus_index(tmp_path):
     assert runner.invoke(app, [*base, "--db", str(tmp_path / "faiss")]).exit_code == 0
     refused = runner.invoke(app, [*base, "--db", str(tmp_path / "faiss"), "--index", "milvus", "--milvus-uri", uri])
     assert refused.exit_code == 2 and "keeps its vectors in its own FAISS index" in refused.output
+
+
+def test_processes_sharing_a_milvus_server_answer_alike(tmp_path):
+    """A milvus-lite gRPC server stands in for Milvus standalone: readers in other processes, one writer here."""
+    import json
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    server = subprocess.Popen([str(Path(sys.executable).with_name("milvus-lite")), "server", "--data-dir",
+                               str(tmp_path / "milvus"), "--host", "127.0.0.1", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        uri = f"http://127.0.0.1:{port}"
+        for _ in range(100):
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        stored, queries = places(120), np.stack([p.vector for p in places(4, seed=5)])
+        with PlaceDatabase.create(tmp_path / "faiss", ENCODER) as faiss_db:
+            faiss_db.add(stored)
+            expected = answers(faiss_db, queries, k=5, where=FILTERS[1])
+        reader = (f"import json, numpy as np; from lidarplace.index import PlaceDatabase, PlaceFilter\n"
+                  f"with PlaceDatabase.open({str(tmp_path / 'shared')!r}) as db:\n"
+                  f"    found = db.search_batch(np.array({queries.tolist()}, np.float32), k=5, "
+                  f"where=PlaceFilter(sessions=['s1', 's2']))\n"
+                  f"print(json.dumps([[(m.place.id, m.place.frame, round(m.score, 5)) for m in f] for f in found]))")
+        with PlaceDatabase.create(tmp_path / "shared", ENCODER, milvus_uri=uri) as writer:
+            writer.add(stored)
+            outputs = [subprocess.run([sys.executable, "-c", reader], capture_output=True, text=True, timeout=120)
+                       for _ in range(2)]
+        for output in outputs:
+            assert output.returncode == 0, output.stderr[-2000:]
+            assert json.loads(output.stdout.strip().splitlines()[-1]) == [[list(m) for m in f] for f in expected]
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
