@@ -6,10 +6,11 @@ database frame lies within 3 m (kitti-logg3d's positive radius) and takes its ki
 `lidarplace.scans.synthetic.classify_revisits` (same direction, lateral: 2-4 m across, opposite). The top-1
 is ranked as a database query ranks it (`benchmarks/accuracy.py`'s `Ranker`: RERANK_CANDIDATES cosine
 candidates re-ranked where the encoder re-ranks). Per world, encoder and kind: the queries, and the shares of
-top-1 within 3 m (a hit), 3-6 m away (the right place, the wrong frame of it) and beyond 6 m (another place).
+top-1 within 3 m (a hit), 3-6 m away (the right place, the wrong frame of it), 6-20 m (nearby: kitti-logg3d's
+ignore band) and beyond 20 m (another place).
 
     .venv/bin/python benchmarks/revisit_misses.py --worlds var/apr/urban-9701 var/apr/campus-9702 \\
-        var/apr/forest-9703 [--encoders bspr scancontext] [--threads 1]
+        var/apr/forest-9703 [--encoders bspr scancontext logpr] [--threads 1]
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from scipy.spatial import cKDTree
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.scans.synthetic import KINDS, classify_revisits
 
-POSITIVE_M, SAME_PLACE_M = 3.0, 6.0
+POSITIVE_M, SAME_PLACE_M, IGNORED_M = 3.0, 6.0, 20.0  # kitti-logg3d ignores 3-20 m
 
 
 def main() -> None:
@@ -36,8 +37,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"| world | encoder | kind | queries with a positive | top-1 within {POSITIVE_M:g} m | "
-          f"{POSITIVE_M:g}-{SAME_PLACE_M:g} m | beyond {SAME_PLACE_M:g} m |")
-    print("|---|---|---|---|---|---|---|")
+          f"{POSITIVE_M:g}-{SAME_PLACE_M:g} m | {SAME_PLACE_M:g}-{IGNORED_M:g} m | beyond {IGNORED_M:g} m |")
+    print("|---|---|---|---|---|---|---|---|")
     for world in args.worlds:
         database, queries = open_sequence(world / "00"), open_sequence(world / "02")
         kinds = classify_revisits([database.poses, queries.poses], [database.times, queries.times + 1e6])[1]
@@ -55,7 +56,8 @@ def main() -> None:
                 top = [int(search(q, every, 1)[0][0]) if search is not None else int(np.argmax(scores[q]))
                        for q in chosen]
                 off = np.linalg.norm(database.poses[top, :2, 3] - queries.poses[chosen, :2, 3], axis=1)
-                bands = (off <= POSITIVE_M, (off > POSITIVE_M) & (off <= SAME_PLACE_M), off > SAME_PLACE_M)
+                bands = (off <= POSITIVE_M, (off > POSITIVE_M) & (off <= SAME_PLACE_M),
+                         (off > SAME_PLACE_M) & (off <= IGNORED_M), off > IGNORED_M)
                 print(f"| {world.name} | {spec} | {kind} | {len(chosen)} | "
                       + " | ".join(f"{band.mean():.0%}" for band in bands) + " |", flush=True)
 
