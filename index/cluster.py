@@ -67,10 +67,6 @@ class RayEncoding:
         self._encoder = ray.put(encoder)  # held for as long as the workers: a restarted one is made from it
         self._workers = [worker.remote(self._encoder, str(Path(sequence_path).resolve())) for _ in range(count)]
 
-    @property
-    def workers(self) -> int:
-        return len(self._workers)
-
     def describe(self, batches: Iterable[list[int]]) -> Iterator[list[Description]]:
         pending = deque()
         for number, frames in enumerate(batches):

@@ -140,9 +140,6 @@ class MilvusVectors:
                 scores[row, column], ids[row, column] = hit["distance"], hit["id"]
         return scores, ids
 
-    def count(self) -> int:
-        return int(self._call(self._client.get_collection_stats, self.collection)["row_count"])
-
     def _call(self, method, *args, **kwargs):
         try:
             return method(*args, **kwargs)

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_build import scene
 
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.build import build_database
@@ -15,14 +16,6 @@ from lidarplace.scans.sequence import write_sequence
 
 ray = pytest.importorskip("ray")
 FRAMES = 40
-
-
-def scene(frame: int) -> np.ndarray:
-    rng = np.random.default_rng(frame)
-    azimuth = rng.uniform(0, 2 * np.pi, 3000)
-    distance = rng.uniform(2, 60, azimuth.size)
-    height = np.sin(3 * azimuth + frame / 7) + distance / 15
-    return np.column_stack([distance * np.cos(azimuth), distance * np.sin(azimuth), height]).astype(np.float32)
 
 
 class DiesOnceScanContext(ScanContext):
