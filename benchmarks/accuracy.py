@@ -20,13 +20,22 @@ its own distance (`scancontext`: the column-shift distance, as its reference; `b
 `ringkey` is ScanContext's ring key alone by cosine, and `logpr` ranks by cosine. An encoder is NAME
 (bundled weights) or NAME=CHECKPOINT_FOLDER, either followed by encoder options, e.g. `scancontext,fov_deg=70.4`.
 
+`--pose-ranked` adds a row for each encoder that ranks as the service's query does once it registers: its
+LOCATE_K best places, the first VERIFY_TOP of them registered onto the query (`lidarplace.index.verify`,
+uncalibrated, as in a database no one has calibrated), and where one verifies, the places nearest its pose
+among those and the ones around it (`lidarplace.index.localise`); a query's score stays its best descriptor
+distance.
+
     .venv/bin/python benchmarks/accuracy.py --worlds var/sim/heldout/* --encoders scancontext bspr logpr --hku
     .venv/bin/python benchmarks/accuracy.py --frames 300 --encoders scancontext ringkey --hku
+    .venv/bin/python benchmarks/accuracy.py --worlds var/sim/heldout4/* var/sim/heldout3/* --encoders bspr \
+        --pose-ranked
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 from pathlib import Path
 
@@ -36,8 +45,13 @@ from scipy.spatial import cKDTree
 from lidarplace.clients.options import encoder_options
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.protocols import get_protocol
+from lidarplace.evaluation.retrieval import cosine_top_k
 from lidarplace.evaluation.scoring import Session, evaluate_session_pairs, evaluate_within_sequence
-from lidarplace.index.database import RERANK_CANDIDATES
+from lidarplace.index.database import RERANK_CANDIDATES, Match
+from lidarplace.index.localise import POSE_NEIGHBOURHOOD, POSE_NEIGHBOURS, nearest_first
+from lidarplace.index.place_scans import DEFAULT_VOXEL, downsample
+from lidarplace.index.store import Place
+from lidarplace.index.verify import verify
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.scans.synthetic import KINDS, classify_revisits
@@ -50,10 +64,12 @@ PLACES = get_protocol("pnv")
 BREAK = 3600.0
 SHOWN_KINDS = ("same", "opposite", "lateral")
 DISTANCE_BANDS = (4.0, 10.0)  # metres: bands 0-4, 4-10 and 10-25 (pnv's positive radius)
+LOCATE_K, VERIFY_TOP = 5, 3  # the service's default top_n and verify_top
 
 
 class Ranker:
-    """An encoder and whether it re-ranks candidates with its payloads."""
+    """An encoder, whether it re-ranks candidates with its payloads, and whether it orders them by the verified
+    pose. Encodings are kept, so a pose-ranked twin (`pose_ranked()`) costs only its registrations."""
 
     def __init__(self, spec: str):
         head, *options = spec.split(",")
@@ -62,12 +78,85 @@ class Ranker:
         self.encoder = get_encoder("scancontext" if name == "ringkey" else name, **encoder_options(options),
                                    **({"checkpoint": checkpoint} if checkpoint else {}))
         self.reranks = self.encoder.reranks and name != "ringkey"
+        self.by_pose = False
+        self._encoded = {}
+
+    def pose_ranked(self) -> Ranker:
+        twin = copy.copy(self)
+        twin.spec, twin.by_pose = f"{self.spec}, nearest the verified pose", True
+        return twin
 
     def encode(self, sequence):
-        return encode_sequence(self.encoder, sequence, keep_payloads=self.reranks, progress=False)
+        if sequence.path not in self._encoded:
+            self._encoded[sequence.path] = encode_sequence(self.encoder, sequence, keep_payloads=self.reranks,
+                                                           progress=False)
+        return self._encoded[sequence.path]
 
-    def search(self, query, database):
-        return encoder_search(self.encoder, query, database, RERANK_CANDIDATES) if self.reranks else None
+    def search(self, query, database, query_frames: Frames | None = None, db_frames: Frames | None = None):
+        """Search rows of `query` (vectors, payloads) in `database`'s; pose-ranked, their frames' clouds and poses."""
+        search = encoder_search(self.encoder, query, database, RERANK_CANDIDATES) if self.reranks else None
+        if not self.by_pose:
+            return search
+        return pose_ranked_search(search or cosine_search(query[0], database[0]),
+                                  self.encoder if self.reranks else None, query[0], database[0], query[1],
+                                  database[1], query_frames, db_frames)
+
+
+def cosine_search(queries: np.ndarray, database: np.ndarray):
+    def search(row: int, allowed: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        ids, distances = cosine_top_k(queries[row:row + 1], database, min(k, len(allowed)), np.array([len(allowed)]))
+        return ids[0], distances[0]
+
+    return search
+
+
+class Frames:
+    """The downsampled clouds (as place scans keep them) and poses of the frames of some sequences, by row."""
+
+    voxel_size = DEFAULT_VOXEL
+
+    def __init__(self, sequences, clouds: dict):
+        """`clouds`: (sequence path, frame) -> cloud, shared by the Frames of one world."""
+        self.rows = [(sequence, frame) for sequence in sequences for frame in range(len(sequence))]
+        self.poses = np.concatenate([sequence.poses for sequence in sequences])
+        self._clouds = clouds
+
+    def cloud(self, row: int) -> np.ndarray:
+        sequence, frame = self.rows[row]
+        if (sequence.path, frame) not in self._clouds:
+            self._clouds[sequence.path, frame] = downsample(sequence.read(frame).points, self.voxel_size)
+        return self._clouds[sequence.path, frame]
+
+    def load(self, place: Place) -> np.ndarray:  # what `verify` asks of place scans
+        return self.cloud(place.frame)
+
+
+def pose_ranked_search(search, encoder, query_vectors, db_vectors, query_payloads, db_payloads,
+                       query_frames: Frames, db_frames: Frames):
+    """What `locate` answers: `search`'s LOCATE_K best, the first VERIFY_TOP registered and, where one verifies,
+    the LOCATE_K nearest its pose of those and of the POSE_NEIGHBOURS best by cosine within POSE_NEIGHBOURHOOD
+    (the rows a database search within that radius returns). Distances: the retrieved ones, ascending."""
+
+    def ranked(row: int, allowed: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        ids, distances = search(row, allowed, max(k, LOCATE_K))
+        matches = matches_of(row, ids, distances)
+        best = verify(query_frames.cloud(row), matches[:VERIFY_TOP], db_frames).best
+        if best is not None:
+            pose = best.world_T_query
+            near = allowed[np.linalg.norm(db_frames.poses[allowed, :2, 3] - pose[:2, 3], axis=1) <= POSE_NEIGHBOURHOOD]
+            near = near[np.argsort(-(db_vectors[near] @ query_vectors[row]), kind="stable")[:POSE_NEIGHBOURS]]
+            near = near[~np.isin(near, ids)]
+            matches = nearest_first(matches + matches_of(row, near, np.zeros(len(near)), registered=False), pose)
+        return np.array([m.place.frame for m in matches[:k]]), np.sort(distances)[:min(k, len(matches))]
+
+    def matches_of(row: int, ids: np.ndarray, distances: np.ndarray, registered: bool = True) -> list[Match]:
+        """Matches for `verify` (with the encoder's yaws where it has them) or, not `registered`, for ordering."""
+        yaws = encoder.rerank(query_payloads[row], db_payloads[ids]).yaws if registered and encoder is not None \
+            else [None] * len(ids)
+        return [Match(Place("db", int(i), np.empty(0), pose=db_frames.poses[i]), 1.0 - d, float(d), yaw)
+                for i, d, yaw in zip(ids, distances, yaws, strict=True)]
+
+    return ranked
 
 
 def kind_recall(result: dict, labels: np.ndarray) -> dict:
@@ -105,19 +194,23 @@ def one_after_the_other(sequences) -> list[np.ndarray]:
     return times
 
 
-def score_world(ranker: Ranker, sequences) -> dict:
+def score_world(ranker: Ranker, sequences, clouds: dict) -> dict:
+    """`clouds`: the world's downsampled clouds (`Frames`), shared by its rankers."""
     encoded = [ranker.encode(s) for s in sequences]
     times = one_after_the_other(sequences)
     vectors = np.concatenate([v for v, _ in encoded])
+    every = Frames(sequences, clouds)
+    frames = {s.name: Frames([s], clouds) for s in sequences}
     joined = (vectors, np.concatenate([p for _, p in encoded]) if ranker.reranks else None)
     loop = evaluate_within_sequence(vectors, np.concatenate([s.poses for s in sequences]), np.concatenate(times),
-                                    LOOP_CLOSURE, ranker.search(joined, joined))
+                                    LOOP_CLOSURE, ranker.search(joined, joined, every, every))
     loop_labels = np.concatenate(classify_revisits([s.poses for s in sequences], times))
 
     by_name = {s.name: e for s, e in zip(sequences, encoded, strict=True)}
     sessions = [Session(s.name, v, s.poses) for s, (v, _) in zip(sequences, encoded, strict=True)]
     places = evaluate_session_pairs(sessions, PLACES, search_for=(
-        lambda db, query: ranker.search(by_name[query.name], by_name[db.name])) if ranker.reranks else None)
+        lambda db, query: ranker.search(by_name[query.name], by_name[db.name], frames[query.name], frames[db.name]))
+        if ranker.reranks or ranker.by_pose else None)
     pooled = {name: [0.0, 0] for name in SHOWN_KINDS}
     bands = np.zeros((len(DISTANCE_BANDS) + 1, 2), dtype=np.int64)
     sequence_of = {s.name: s for s in sequences}
@@ -175,9 +268,9 @@ def simulated_worlds(work: Path, seed: int, frames: int, sensor: str, run: int) 
 def score_worlds(rankers: list[Ranker], worlds: dict[str, Path]) -> dict:
     results = {}
     for name, folder in worlds.items():
-        sequences = sessions_of(folder)
+        sequences, clouds = sessions_of(folder), {}
         for ranker in rankers:
-            results[f"{name} | {ranker.spec}"] = result = score_world(ranker, sequences)
+            results[f"{name} | {ranker.spec}"] = result = score_world(ranker, sequences, clouds)
             print(row(name, ranker.spec, result), flush=True)
     return results
 
@@ -192,6 +285,8 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("var/benchmarks/accuracy"))
     parser.add_argument("--once", action="store_true", help="skip the second simulation and comparison")
     parser.add_argument("--hku", action="store_true", help="also score the real hku_1 run")
+    parser.add_argument("--pose-ranked", action="store_true",
+                        help="also each encoder ranking nearest the verified pose first, as a service query does")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's); 1 when other jobs "
                         "share the cores, where two OpenMP threads each slow everything down")
     args = parser.parse_args()
@@ -200,6 +295,8 @@ def main() -> None:
 
         torch.set_num_threads(args.threads)
     rankers = [Ranker(spec) for spec in args.encoders]
+    if args.pose_ranked:
+        rankers = [twin for ranker in rankers for twin in (ranker, ranker.pose_ranked())]
 
     print("\n".join(HEADER))
     if args.worlds:
@@ -214,8 +311,9 @@ def main() -> None:
         hku = open_sequence(HKU)
         for ranker in rankers:
             encoded = ranker.encode(hku)
+            frames = Frames([hku], {})
             result = evaluate_within_sequence(encoded[0], hku.poses, hku.times, LOOP_CLOSURE,
-                                              ranker.search(encoded, encoded))
+                                              ranker.search(encoded, encoded, frames, frames))
             print(f"hku_1 (real Livox Avia), {ranker.spec}: kitti-logg3d recall@1 {percent(result['recall_at_1'])}% "
                   f"of {result['num_with_positive']} revisits, max-F1 {result['max_f1']:.3f}")
 

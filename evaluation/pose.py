@@ -75,14 +75,16 @@ def evaluate_poses(truth: np.ndarray, estimates: dict[str, np.ndarray], top1_pos
 
 
 def estimates_from_located(located: list[Located]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The verified and APR poses of `locate` answers (NaN where none) and the top-1 places' x, y."""
+    """The verified and APR poses of `locate` answers (NaN where none) and the x, y of the places their
+    descriptor ranked first (not the pose-ranked first, which the verified pose chose)."""
     missing = np.full((4, 4), np.nan)
     verified = np.stack([a.pose if a.pose_source == "verified" else missing for a in located])
     estimates = {"verified": verified}
     if any(a.apr_pose is not None for a in located):
         estimates["apr"] = np.stack([a.apr_pose if a.apr_pose is not None else missing for a in located])
-    top1 = np.array([a.matches[0].place.pose[:2, 3] if a.matches and a.matches[0].place.pose is not None
-                     else (np.nan, np.nan) for a in located], np.float64).reshape(-1, 2)
+    tops = [a.retrieved[0] if a.retrieved else None for a in located]
+    top1 = np.array([top.place.pose[:2, 3] if top is not None and top.place.pose is not None else (np.nan, np.nan)
+                     for top in tops], np.float64).reshape(-1, 2)
     return estimates, top1
 
 

@@ -65,9 +65,10 @@ def calibration_samples(located: list[Located], truth: np.ndarray, tolerance: To
     """Features and labels of every registered candidate, and the top-1 distances and labels of every query."""
     features, correct, top1_distance, top1_right = [], [], [], []
     for answer, query_pose in zip(located, truth, strict=True):
-        if answer.matches and answer.matches[0].place.pose is not None:
-            top1_distance.append(answer.matches[0].distance)
-            offset = answer.matches[0].place.pose[:2, 3] - query_pose[:2, 3]
+        top = answer.retrieved[0] if answer.retrieved else None
+        if top is not None and top.place.pose is not None:
+            top1_distance.append(top.distance)
+            offset = top.place.pose[:2, 3] - query_pose[:2, 3]
             top1_right.append(np.linalg.norm(offset) <= tolerance.positive_radius)
         for candidate in answer.verification.candidates:
             if candidate.world_T_query is None:

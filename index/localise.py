@@ -8,6 +8,12 @@ verifies gets the APR pose itself, and without a pose model no pose.
 
 `Located.pose_source` says where the pose came from: "verified" (registration against a retrieved place),
 "verified_near_apr" (registration against a place found near the APR pose), "apr" or "none".
+
+Once a registration verifies the pose, the answer's places are the `k` nearest that pose (`Located.ranked_by`
+"pose", else "descriptor") among the retrieved ones and the best-ranked POSE_NEIGHBOURS within
+POSE_NEIGHBOURHOOD of it: on a revisit in another lane a descriptor finds the stretch of road but ranks frames
+a few metres along it first, and the nearest frame is often not among its candidates at all, while the
+registered pose is within centimetres (docs/experiments/2026-12-23-lateral-revisits.md).
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ from lidarplace.scans.sequence import Sequence
 
 APR_SEARCH_RADIUS = 10.0  # metres around the APR position searched when no retrieved place verifies
 APR_SEEDED = 2  # places near the APR pose registered
+POSE_NEIGHBOURHOOD = 5.0  # metres (2-D) around a verified pose whose places join the answer
+POSE_NEIGHBOURS = 20  # of those, the best-ranked that can
 POSE_METHODS = ("apr-bica", "scene-coordinates")  # the `method` of each kind of pose model
 
 
@@ -56,6 +64,8 @@ class Located:
     apr_method: str | None = None
     seconds: dict = field(default_factory=dict)  # describe, search, registration, apr
     apr_scans: int = 0  # scans the APR pose came from: 1, or a window's
+    ranked_by: str = "descriptor"  # the order of `matches`: "descriptor", or "pose" (nearest the verified pose first)
+    retrieved: list[Match] = field(default_factory=list)  # the places as the descriptor ranked them
 
 
 def check_pose_model_fits(database: PlaceDatabase, pose_model) -> None:
@@ -181,8 +191,15 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
         verification = replace(verification, candidates=verification.candidates + seeded.candidates,
                                seeded=len(seeded.candidates))
         best, source = seeded.best, "verified_near_apr"
+    retrieved, ranked_by = matches, "descriptor"
     if best is not None and best.world_T_query is not None:
         pose, confidence = best.world_T_query, best.confidence
+        start = time.perf_counter()
+        nearby = _places_near(database, encoder, description, pose, POSE_NEIGHBOURHOOD, POSE_NEIGHBOURS, where)
+        seconds["search"] += time.perf_counter() - start
+        known = {match.id for match in matches}
+        matches = nearest_first(matches + [m for m in nearby if m.id not in known], pose)[:k]
+        ranked_by = "pose"
     elif apr_pose is not None:
         pose, source, confidence = apr_pose, "apr", float(apr_confidence)
     else:
@@ -190,15 +207,32 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
     calibrated = pose_model is not None and (pose_model.window.confidence.calibrated if len(earlier)
                                              else pose_model.calibrated)
     return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence, calibrated,
-                   pose_model and pose_model.method, seconds, len(earlier) + 1 if pose_model is not None else 0)
+                   pose_model and pose_model.method, seconds, len(earlier) + 1 if pose_model is not None else 0,
+                   ranked_by, retrieved)
+
+
+def nearest_first(matches: list[Match], world_T_query: np.ndarray) -> list[Match]:
+    """The matches ordered by their place's distance to the query's position (3-D), ties and places without a
+    pose (last) in their order."""
+    def metres(match: Match) -> float:
+        pose = match.place.pose
+        return np.inf if pose is None else float(np.linalg.norm(pose[:3, 3] - world_T_query[:3, 3]))
+
+    return sorted(matches, key=metres)
+
+
+def _places_near(database: PlaceDatabase, encoder: Encoder, description, pose: np.ndarray, radius: float,
+                 count: int, where: PlaceFilter | None) -> list[Match]:
+    """The `count` best-ranked places within `radius` (2-D) of a pose; a `near` of `where` gives way to it."""
+    around = replace(where or PlaceFilter(), near=(float(pose[0, 3]), float(pose[1, 3])), radius=radius)
+    return database.search_descriptions(encoder, [description], k=count, where=around)[0]
 
 
 def _near_apr(database: PlaceDatabase, encoder: Encoder, description, apr_pose: np.ndarray,
               where: PlaceFilter | None, registered: set[int]) -> list[Match]:
     """The best-ranked places within APR_SEARCH_RADIUS of the APR position not registered yet."""
-    around = replace(where or PlaceFilter(), near=(float(apr_pose[0, 3]), float(apr_pose[1, 3])),
-                     radius=APR_SEARCH_RADIUS)
-    found = database.search_descriptions(encoder, [description], k=APR_SEEDED + len(registered), where=around)[0]
+    found = _places_near(database, encoder, description, apr_pose, APR_SEARCH_RADIUS, APR_SEEDED + len(registered),
+                         where)
     return [match for match in found if match.id not in registered][:APR_SEEDED]
 
 
@@ -253,7 +287,8 @@ def located_json(located: Located) -> dict:
     near_apr = located.verification.candidates[len(located.verification.candidates) - located.verification.seeded:]
     places = [_place_json(rank, match, candidates.get(match.id)) for rank, match in enumerate(located.matches, 1)]
     places += [{**_place_json(None, candidate.match, candidate), "near_apr": True} for candidate in near_apr]
-    return {"places": places, "pose": _pose_list(located.pose), "pose_source": located.pose_source,
+    return {"places": places, "ranked_by": located.ranked_by, "pose": _pose_list(located.pose),
+            "pose_source": located.pose_source,
             "confidence": round(located.confidence, 4), "calibrated": located.verification.calibrated,
             "apr": None if located.apr_pose is None else
             {"pose": _pose_list(located.apr_pose), "confidence": round(float(located.apr_confidence), 4),

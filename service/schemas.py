@@ -106,6 +106,9 @@ class QueryResult(BaseModel):
     database: str
     points: int
     matches: list[Match]
+    ranked_by: Literal["descriptor", "pose"] = Field(
+        "descriptor", description="The order of matches: by descriptor distance, or, once a registration verified "
+        "the query's pose, nearest that pose first.")
     pose_estimates: PoseEstimates
     timings_ms: dict[str, float] = Field(description="decode, preprocess, encode, search, verify, total.")
     preview: list[list[float]] | None = Field(None, description="Sensor-frame (x, y) of some of the scan's points, "

@@ -2,6 +2,7 @@
 
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,7 +19,8 @@ from lidarplace.index.calibrate import (
     calibrate_database,
     fit_calibration,
 )
-from lidarplace.index.localise import database_encoder
+from lidarplace.index.database import Match
+from lidarplace.index.localise import database_encoder, locate, nearest_first
 from lidarplace.index.place_scans import keep_place_scans
 from lidarplace.index.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
@@ -183,6 +185,39 @@ def test_places_near_the_apr_pose_are_the_ones_within_its_radius(world):
         far = query.poses[10].copy()
         far[0, 3] += 1000.0
         assert _near_apr(database, encoder, description, far, None, set()) == []
+
+
+def test_places_are_ranked_nearest_the_verified_pose(world):
+    from lidarplace.index.database import PlaceDatabase
+
+    root, _ = world
+    query = open_sequence(root / "sim" / "01")
+    frames = range(0, len(query), 3)
+    with PlaceDatabase.open(root / "db") as database:
+        encoder = database_encoder(database)
+        answers = [locate(database, encoder, query.read(frame).points, k=5) for frame in frames]
+    pose_ranked = [a for a in answers if a.ranked_by == "pose"]
+    assert len(pose_ranked) > len(answers) // 2
+    top_metres, best_metres = [], []
+    for answer, frame in zip(answers, frames, strict=True):
+        distances = [m.distance for m in answer.retrieved]
+        assert len(answer.matches) == len(answer.retrieved) == 5 and distances == sorted(distances)
+        if answer.ranked_by == "descriptor":
+            assert answer.pose_source != "verified" and answer.matches == answer.retrieved
+            continue
+        from_pose = [np.linalg.norm(m.place.pose[:3, 3] - answer.pose[:3, 3]) for m in answer.matches]
+        assert from_pose == sorted(from_pose)
+        truth = query.poses[frame][:3, 3]
+        top_metres.append(np.linalg.norm(answer.matches[0].place.pose[:3, 3] - truth))
+        best_metres.append(np.linalg.norm(answer.retrieved[0].place.pose[:3, 3] - truth))
+    # the verified pose's nearest place is nearer the query than the descriptor's best, and never further
+    assert np.mean(top_metres) < np.mean(best_metres) and all(np.less_equal(top_metres, np.add(best_metres, 1.0)))
+
+    place = answers[0].matches[0].place
+    unposed = Match(replace(place, pose=None), 0.9, 0.1)
+    near, far = (Match(replace(place, pose=np.diag([1.0, 1, 1, 1]) + np.eye(4, k=3) * x), 0.5, 0.5)
+                 for x in (1.0, 5.0))
+    assert nearest_first([unposed, far, near], np.eye(4)) == [near, far, unposed]
 
 
 def test_evaluate_pose_reports_verified_errors(world, tmp_path):

@@ -388,8 +388,10 @@ def test_verified_pose_where_the_database_keeps_place_scans(service, real_data):
     assert abs(abs(yaw) - 149) < 5
     assert 1.0 < np.hypot(world_T_query[0, 3] - 10, world_T_query[1, 3] - 20) < 4.0
     assert result["matches"][0]["verification"]["verified"] and result["timings_ms"]["verify"] > 0
+    assert result["ranked_by"] == "pose"
     skipped = service.post("/v1/databases/v/query", content=second.read_bytes(), params={"verify_top": 0}).json()
     assert skipped["pose_estimates"]["verified"] is None and skipped["timings_ms"]["verify"] == 0
+    assert skipped["ranked_by"] == "descriptor"
 
 
 def test_verifying_without_place_scans_is_409(filled, real_data):

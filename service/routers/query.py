@@ -217,13 +217,13 @@ def _answer(name, database, batcher, window: ScanWindowParts, settings, top_n, w
         timings.update(search=1e3 * seconds["search"], verify=1e3 * seconds["registration"])
         if "apr" in seconds:
             timings["apr"] = 1e3 * seconds["apr"]
-        found = located.matches
+        found, ranked_by = located.matches, located.ranked_by
         estimates = PoseEstimates(verified=_verified(located), apr=_apr(located))
         checked = {c.match.id: c for c in located.verification.candidates}
     else:
         found = database.search_descriptions(batcher.encoder, [description], k=top_n, where=where)[0]
         timings["search"] = lap()
-        estimates, checked = PoseEstimates(), {}
+        estimates, checked, ranked_by = PoseEstimates(), {}, "descriptor"
         timings["verify"] = 0.0
     timings["total"] = 1e3 * (clock[-1] - clock[0])
     matches = [
@@ -234,5 +234,5 @@ def _answer(name, database, batcher, window: ScanWindowParts, settings, top_n, w
         for rank, m in enumerate(found, start=1)
     ]
     drawn = points[::max(1, -(-len(points) // preview)), :2].round(2).tolist() if preview else None
-    return QueryResult(database=name, points=len(scan), matches=matches, pose_estimates=estimates, timings_ms=timings,
-                       preview=drawn)
+    return QueryResult(database=name, points=len(scan), matches=matches, ranked_by=ranked_by, pose_estimates=estimates,
+                       timings_ms=timings, preview=drawn)
