@@ -9,7 +9,8 @@ the scene. The trainer validates on the same queries, so the last epoch is score
 
 Rows: ScanContext (ring key by cosine, and re-ranked by its column-shift distance), the bundled bspr weights and
 the fine-tuned ones (by cosine, and re-ranked by the match maps as a database query is; among the cosine top 25,
-since the protocol's recall@25 needs that many).
+since the protocol's recall@25 needs that many); each also as a service query answers once a registration
+verifies its pose: the places nearest that pose first (`benchmarks/accuracy.py --pose-ranked`).
 
     .venv/bin/python benchmarks/finetune.py --out var/finetune/hku --threads 1
     .venv/bin/python benchmarks/finetune.py --out var/finetune/hku-sim --threads 1 \
@@ -22,9 +23,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from itertools import product
 from pathlib import Path
 
 import torch
+from accuracy import Frames, cosine_search, pose_ranked_search
 
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.protocols import get_protocol
@@ -49,12 +52,16 @@ def score(spec: str, checkpoint: Path | None, sequence, protocol) -> list[dict]:
     encoder = get_encoder(spec, **({"checkpoint": str(checkpoint)} if checkpoint else {}))
     vectors, payloads = encode_sequence(encoder, sequence, keep_payloads=encoder.reranks, progress=False)
     weights = str(checkpoint) if checkpoint else ("bundled" if isinstance(encoder, LearnedEncoder) else "-")
+    frames = Frames([sequence], {})
     rows = []
-    for rerank in (False, True) if encoder.reranks else (False,):
+    for rerank, by_pose in product((False, True) if encoder.reranks else (False,), (False, True)):
         search = encoder_search(encoder, (vectors, payloads), (vectors, payloads), RERANK_CANDIDATES) \
             if rerank else None
+        if by_pose:
+            search = pose_ranked_search(search or cosine_search(vectors, vectors), encoder if rerank else None,
+                                        vectors, vectors, payloads, payloads, frames, frames)
         result = evaluate_within_sequence(vectors, sequence.poses, sequence.times, protocol, search)
-        rows.append({"encoder": spec, "weights": weights, "rerank": rerank,
+        rows.append({"encoder": spec, "weights": weights, "rerank": rerank, "by_pose": by_pose,
                      "queries": result["num_queries"], "revisits": result["num_with_positive"],
                      "recall_at_1": result["recall_at_1"], "max_f1": result["max_f1"],
                      "precision": result["f1_precision"], "recall": result["f1_recall"]})
@@ -98,6 +105,7 @@ def main() -> None:
     for row in rows:
         ranked = ("column-shift distance" if row["encoder"] == "scancontext" else "match maps") if row["rerank"] \
             else ("ring key, cosine" if row["encoder"] == "scancontext" else "cosine")
+        ranked += ", nearest the verified pose" if row["by_pose"] else ""
         print(f"| {row['encoder']} | {row['weights']} | {ranked} | {100 * row['recall_at_1']:.1f} | "
               f"{row['max_f1']:.3f} ({row['precision']:.2f}, {row['recall']:.2f}) |")
 
