@@ -275,6 +275,7 @@ def _place_json(rank: int | None, match: Match, candidate) -> dict:
             "place_T_query": _pose_list(registration.place_T_query),
             "yaw_deg": round(float(np.degrees(registration.yaw)), 3),
             "translation_m": round(registration.translation, 4), "fitness": round(registration.fitness, 4),
+            "peak": round(registration.peak, 4),
             "inlier_rmse_m": round(registration.inlier_rmse, 4), "confidence": round(candidate.confidence, 4),
             "verified": candidate.verified, "world_T_query": _pose_list(candidate.world_T_query)}
     return entry

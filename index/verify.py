@@ -15,8 +15,13 @@ ScanContext's candidate_R_query = Rz(yaw).
 
 Confidence: a logistic model of (fitness, inlier RMSE / fitness distance, descriptor distance) fitted by
 `lidarplace.index.calibrate` on a sequence with ground truth; a candidate is verified when its confidence
-reaches the calibrated threshold. Without a calibration the confidence is the fitness itself and the
-threshold `UNCALIBRATED_FITNESS` (say so: `calibrated` is False in every result).
+reaches the calibrated threshold. Without a calibration (say so: `calibrated` is False in every result) a
+candidate is verified when its fitness reaches UNCALIBRATED_FITNESS or its peak UNCALIBRATED_PEAK, and the
+confidence is the larger of the fitness and the peak scaled to the same threshold. The peak is the share of
+the fitness lost when the aligned query moves PEAK_SHIFT metres along the place's x or y (the mean of the four
+moves): a right alignment is a sharp peak, a wrong place where little but the ground agrees is flat. Fitness
+alone follows the sensor's density: a 16-beam sensor's right alignments score 0.3-0.7, below what a wrong
+place scores with 64 beams (docs/experiments/2026-12-23-lateral-revisits.md).
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ from lidarplace.scans.io import write_atomic
 from lidarplace.scans.preprocess import as_cloud
 
 CALIBRATION_FILE = "pose_calibration.json"
-UNCALIBRATED_FITNESS = 0.6
+UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.4
+PEAK_SHIFT = 2.0  # metres
 # "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
 VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
 METHODS = tuple(VOXEL_SIZES)
@@ -84,6 +90,7 @@ class Registration:
     initial_yaw: float
     information: np.ndarray  # 6x6, open3d order (rotation x y z, translation x y z)
     seconds: float
+    peak: float = 0.0  # share of the fitness lost PEAK_SHIFT metres off the alignment
 
     @property
     def yaw(self) -> float:
@@ -165,25 +172,38 @@ def _small_gicp_icp(query: np.ndarray, place: np.ndarray, yaws: np.ndarray, conf
     return starts[0]
 
 
-def registration_quality(query: np.ndarray, place: np.ndarray, place_T_query: np.ndarray, distance: float,
-                         threads: int = 1) -> tuple[float, float, np.ndarray]:
-    """Fitness (share of query points with a place point within `distance` once moved by place_T_query), the
-    RMSE of those pairs, and their 6x6 information matrix as open3d's get_information_matrix_from_point_clouds
-    gives it: the sum of G^T G over the pairs' place points p, G = [-[p]x | I] (rotation x y z, translation)."""
-    query, place = np.asarray(query[:, :3], np.float64), np.asarray(place[:, :3], np.float64)
+def _inlier_distances(tree: small_gicp.KdTree, query: np.ndarray, place_T_query: np.ndarray,
+                      threads: int) -> tuple[np.ndarray, np.ndarray]:
     moved = query @ place_T_query[:3, :3].T + place_T_query[:3, 3]
-    nearest, squared = small_gicp.KdTree(place, threads).batch_knn_search(moved, 1, threads)
-    inliers = squared[:, 0] <= distance**2
+    nearest, squared = tree.batch_knn_search(moved, 1, threads)
+    return nearest[:, 0], squared[:, 0]
+
+
+def registration_quality(query: np.ndarray, place: np.ndarray, place_T_query: np.ndarray, distance: float,
+                         threads: int = 1) -> tuple[float, float, np.ndarray, float]:
+    """Fitness (share of query points with a place point within `distance` once moved by place_T_query), the
+    RMSE of those pairs, their 6x6 information matrix as open3d's get_information_matrix_from_point_clouds
+    gives it (the sum of G^T G over the pairs' place points p, G = [-[p]x | I], rotation x y z, translation),
+    and the peak (module notes)."""
+    query, place = np.asarray(query[:, :3], np.float64), np.asarray(place[:, :3], np.float64)
+    tree = small_gicp.KdTree(place, threads)
+    nearest, squared = _inlier_distances(tree, query, place_T_query, threads)
+    inliers = squared <= distance**2
     if not inliers.any():
-        return 0.0, 0.0, np.zeros((6, 6))
-    pairs = place[nearest[inliers, 0].astype(np.int64)]
+        return 0.0, 0.0, np.zeros((6, 6)), 0.0
+    pairs = place[nearest[inliers].astype(np.int64)]
     x, y, z = pairs.sum(axis=0)
     information = np.zeros((6, 6))
     information[:3, :3] = np.sum(pairs**2) * np.eye(3) - pairs.T @ pairs
     information[:3, 3:] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
     information[3:, :3] = information[:3, 3:].T
     information[3:, 3:] = len(pairs) * np.eye(3)
-    return float(inliers.mean()), float(np.sqrt(squared[inliers, 0].mean())), information
+    fitness, shifted = float(inliers.mean()), []
+    for shift in ((PEAK_SHIFT, 0.0), (-PEAK_SHIFT, 0.0), (0.0, PEAK_SHIFT), (0.0, -PEAK_SHIFT)):
+        moved = place_T_query.copy()
+        moved[:2, 3] += shift
+        shifted.append(np.mean(_inlier_distances(tree, query, moved, threads)[1] <= distance**2))
+    return fitness, float(np.sqrt(squared[inliers].mean())), information, float(1.0 - np.mean(shifted) / fitness)
 
 
 def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = None,
@@ -197,10 +217,10 @@ def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = N
     yaws = initial_yaw + 2.0 * np.pi * np.arange(config.yaw_hypotheses) / config.yaw_hypotheses
     icp = _small_gicp_icp if config.method == "small-gicp" else _open3d_icp
     transform = icp(query, place, yaws, config)
-    fitness, rmse, information = registration_quality(query, place, transform, config.fitness_distance,
-                                                      config.threads)
+    fitness, rmse, information, peak = registration_quality(query, place, transform, config.fitness_distance,
+                                                            config.threads)
     return Registration(place_T_query=transform, fitness=fitness, inlier_rmse=rmse, initial_yaw=float(initial_yaw),
-                        information=information, seconds=time.perf_counter() - start)
+                        information=information, seconds=time.perf_counter() - start, peak=peak)
 
 
 @dataclass(frozen=True)
@@ -218,7 +238,7 @@ class Calibration:
     def confidence(self, registration: Registration, descriptor_distance: float,
                    config: RegistrationConfig = RegistrationConfig()) -> float:
         if not self.calibrated:
-            return registration.fitness
+            return max(registration.fitness, registration.peak * UNCALIBRATED_FITNESS / UNCALIBRATED_PEAK)
         features = np.array([registration.fitness, registration.inlier_rmse / config.fitness_distance,
                              descriptor_distance])
         return float(1.0 / (1.0 + np.exp(-(features @ np.asarray(self.coefficients) + self.intercept))))

@@ -78,6 +78,7 @@ class Verification(BaseModel):
     confidence: float
     verified: bool
     fitness: float
+    peak: float = Field(description="Share of the fitness lost 2 m off the alignment: high for a right one.")
     inlier_rmse_m: float
     world_T_query: Pose | None
 

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -63,15 +65,30 @@ def test_quality_is_open3ds_evaluation_and_information(kitti_pair):
 
     query, place = kitti_pair
     transform = register(query, place).place_T_query
-    fitness, rmse, information = registration_quality(query, place, transform, 0.5)
+    fitness, rmse, information, _ = registration_quality(query, place, transform, 0.5)
     source, target = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.astype(np.float64))) for c in kitti_pair)
     registration = o3d.pipelines.registration
     expected = registration.evaluate_registration(source, target, 0.5, transform)
     assert fitness == pytest.approx(expected.fitness) and rmse == pytest.approx(expected.inlier_rmse)
     expected = registration.get_information_matrix_from_point_clouds(source, target, 0.5, transform)
     assert np.allclose(information, expected, rtol=1e-9)
-    fitness, rmse, information = registration_quality(query, place + 100.0, transform, 0.5)  # nothing within 0.5 m
-    assert fitness == 0.0 and rmse == 0.0 and not information.any()
+    fitness, rmse, information, peak = registration_quality(query, place + 100.0, transform, 0.5)  # nothing near
+    assert fitness == peak == rmse == 0.0 and not information.any()
+
+
+def test_uncalibrated_verification_takes_a_sharp_peak_or_a_high_fitness(kitti_pair, real_data):
+    """KITTI 08 720 -> 1500 (the same place) against KITTI 00 frame 94 (another): the right alignment loses
+    over a third of its fitness 2 m off, the wrong one about a tenth. A 16-beam sensor's right alignment has a
+    low fitness and a sharp peak, and is verified by its peak."""
+    query, place = kitti_pair
+    other = downsample(read_scan(real_data / "kitti00" / "000094.bin").xyz)
+    right, wrong = register(query, place), register(query, other)
+    assert right.peak > 0.3 and wrong.peak < 0.2 and right.fitness > 0.6 > wrong.fitness
+    uncalibrated = Calibration()
+    assert uncalibrated.confidence(right, 0.1) >= uncalibrated.confidence_threshold
+    assert uncalibrated.confidence(wrong, 0.1) < uncalibrated.confidence_threshold
+    assert uncalibrated.confidence(replace(right, fitness=0.3, peak=0.45), 0.1) == pytest.approx(0.675)
+    assert uncalibrated.confidence(replace(right, fitness=0.5, peak=0.35), 0.1) == pytest.approx(0.525)
 
 
 def test_known_transform_of_a_real_scan_is_recovered(kitti_pair):

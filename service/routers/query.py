@@ -162,7 +162,7 @@ def _verified(located) -> PoseEstimate | None:
     best = located.verification.best
     if best is None or best.world_T_query is None:
         return None
-    method = "registration, calibrated" if located.verification.calibrated else "registration, uncalibrated fitness"
+    method = "registration, " + ("calibrated" if located.verification.calibrated else "uncalibrated fitness and peak")
     if located.pose_source == "verified_near_apr":
         method = f"{method}, against a place near the APR pose"
     return PoseEstimate(pose=pose_list(best.world_T_query), confidence=best.confidence, method=method,
@@ -183,7 +183,8 @@ def _verification(candidate) -> Verification | None:
         return None
     registration = candidate.registration
     return Verification(confidence=candidate.confidence, verified=candidate.verified, fitness=registration.fitness,
-                        inlier_rmse_m=registration.inlier_rmse, world_T_query=pose_list(candidate.world_T_query))
+                        peak=registration.peak, inlier_rmse_m=registration.inlier_rmse,
+                        world_T_query=pose_list(candidate.world_T_query))
 
 
 def _answer(name, database, batcher, window: ScanWindowParts, settings, top_n, where, verify_top, pose_model,
