@@ -16,12 +16,12 @@ ScanContext's candidate_R_query = Rz(yaw).
 Confidence: a logistic model of (fitness, inlier RMSE / fitness distance, descriptor distance) fitted by
 `lidarplace.index.calibrate` on a sequence with ground truth; a candidate is verified when its confidence
 reaches the calibrated threshold. Without a calibration (say so: `calibrated` is False in every result) a
-candidate is verified when its fitness reaches UNCALIBRATED_FITNESS or its peak UNCALIBRATED_PEAK, and the
-confidence is the larger of the fitness and the peak scaled to the same threshold. The peak is the share of
-the fitness lost when the aligned query moves PEAK_SHIFT metres along the place's x or y (the mean of the four
-moves): a right alignment is a sharp peak, a wrong place where little but the ground agrees is flat. Fitness
-alone follows the sensor's density: a 16-beam sensor's right alignments score 0.3-0.7, below what a wrong
-place scores with 64 beams (docs/experiments/2026-12-23-lateral-revisits.md).
+candidate is verified when its fitness reaches UNCALIBRATED_FITNESS or, with a fitness of at least
+PEAK_MIN_FITNESS, its peak UNCALIBRATED_PEAK; the confidence is the larger of the fitness and the peak scaled
+to the same threshold. The peak is the share of the fitness lost when the aligned query moves PEAK_SHIFT metres
+along the place's x or y (the mean of the four moves): a right alignment is a sharp peak, a wrong place where
+little but the ground agrees is flat. Fitness alone follows the sensor's density: a 16-beam sensor's right
+alignments score 0.25-0.9, a 64-beam sensor's wrong ones up to 0.58 (`benchmarks/verification_peak.py`).
 """
 
 from __future__ import annotations
@@ -43,8 +43,9 @@ from lidarplace.scans.io import write_atomic
 from lidarplace.scans.preprocess import as_cloud
 
 CALIBRATION_FILE = "pose_calibration.json"
-UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.4
+UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.5
 PEAK_SHIFT = 2.0  # metres
+PEAK_MIN_FITNESS = 0.2  # the peak is a ratio: on a few inliers it means nothing
 # "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
 VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
 METHODS = tuple(VOXEL_SIZES)
@@ -238,6 +239,8 @@ class Calibration:
     def confidence(self, registration: Registration, descriptor_distance: float,
                    config: RegistrationConfig = RegistrationConfig()) -> float:
         if not self.calibrated:
+            if registration.fitness < PEAK_MIN_FITNESS:
+                return registration.fitness
             return max(registration.fitness, registration.peak * UNCALIBRATED_FITNESS / UNCALIBRATED_PEAK)
         features = np.array([registration.fitness, registration.inlier_rmse / config.fitness_distance,
                              descriptor_distance])

@@ -87,8 +87,9 @@ def test_uncalibrated_verification_takes_a_sharp_peak_or_a_high_fitness(kitti_pa
     uncalibrated = Calibration()
     assert uncalibrated.confidence(right, 0.1) >= uncalibrated.confidence_threshold
     assert uncalibrated.confidence(wrong, 0.1) < uncalibrated.confidence_threshold
-    assert uncalibrated.confidence(replace(right, fitness=0.3, peak=0.45), 0.1) == pytest.approx(0.675)
-    assert uncalibrated.confidence(replace(right, fitness=0.5, peak=0.35), 0.1) == pytest.approx(0.525)
+    assert uncalibrated.confidence(replace(right, fitness=0.3, peak=0.55), 0.1) == pytest.approx(0.66)
+    assert uncalibrated.confidence(replace(right, fitness=0.5, peak=0.4), 0.1) == pytest.approx(0.5)
+    assert uncalibrated.confidence(replace(right, fitness=0.15, peak=0.6), 0.1) == pytest.approx(0.15)
 
 
 def test_known_transform_of_a_real_scan_is_recovered(kitti_pair):
