@@ -18,10 +18,11 @@ Confidence: a logistic model of (fitness, inlier RMSE / fitness distance, descri
 reaches the calibrated threshold. Without a calibration (say so: `calibrated` is False in every result) a
 candidate is verified when its fitness reaches UNCALIBRATED_FITNESS or, with a fitness of at least
 PEAK_MIN_FITNESS, its peak UNCALIBRATED_PEAK; the confidence is the larger of the fitness and the peak scaled
-to the same threshold. The peak is the share of the fitness lost when the aligned query moves PEAK_SHIFT metres
-along the place's x or y (the mean of the four moves): a right alignment is a sharp peak, a wrong place where
-little but the ground agrees is flat. Fitness alone follows the sensor's density: a 16-beam sensor's right
-alignments score 0.25-0.9, a 64-beam sensor's wrong ones up to 0.58 (`benchmarks/verification_peak.py`).
+to the same threshold. The peak is the share of the fitness lost when the aligned query (PEAK_POINTS of its
+points, evenly strided) moves PEAK_SHIFT metres along the place's x or y (the mean of the four moves): a right
+alignment is a sharp peak, a wrong place where little but the ground agrees is flat. Fitness alone follows the
+sensor's density: a 16-beam sensor's right alignments score 0.25-0.9, a 64-beam sensor's wrong ones up to 0.58
+(`benchmarks/verification_peak.py`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from lidarplace.scans.preprocess import as_cloud
 CALIBRATION_FILE = "pose_calibration.json"
 UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.5
 PEAK_SHIFT = 2.0  # metres
+PEAK_POINTS = 4000  # query points the moved alignments are scored on: the full cloud took 45 ms more a candidate
 PEAK_MIN_FITNESS = 0.2  # the peak is a ratio: on a few inliers it means nothing
 # "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
 VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
@@ -199,12 +201,14 @@ def registration_quality(query: np.ndarray, place: np.ndarray, place_T_query: np
     information[:3, 3:] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
     information[3:, :3] = information[:3, 3:].T
     information[3:, 3:] = len(pairs) * np.eye(3)
-    fitness, shifted = float(inliers.mean()), []
+    stride = -(-len(query) // PEAK_POINTS)
+    sample, shifted = query[::stride], []
     for shift in ((PEAK_SHIFT, 0.0), (-PEAK_SHIFT, 0.0), (0.0, PEAK_SHIFT), (0.0, -PEAK_SHIFT)):
         moved = place_T_query.copy()
         moved[:2, 3] += shift
-        shifted.append(np.mean(_inlier_distances(tree, query, moved, threads)[1] <= distance**2))
-    return fitness, float(np.sqrt(squared[inliers].mean())), information, float(1.0 - np.mean(shifted) / fitness)
+        shifted.append(np.mean(_inlier_distances(tree, sample, moved, threads)[1] <= distance**2))
+    peak = 1.0 - np.mean(shifted) / max(inliers[::stride].mean(), 1e-9)
+    return float(inliers.mean()), float(np.sqrt(squared[inliers].mean())), information, float(peak)
 
 
 def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = None,
