@@ -92,8 +92,8 @@ class Registration:
     inlier_rmse: float
     initial_yaw: float
     information: np.ndarray  # 6x6, open3d order (rotation x y z, translation x y z)
+    peak: float  # share of the fitness lost PEAK_SHIFT metres off the alignment
     seconds: float
-    peak: float = 0.0  # share of the fitness lost PEAK_SHIFT metres off the alignment
 
     @property
     def yaw(self) -> float:
@@ -225,7 +225,7 @@ def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = N
     fitness, rmse, information, peak = registration_quality(query, place, transform, config.fitness_distance,
                                                             config.threads)
     return Registration(place_T_query=transform, fitness=fitness, inlier_rmse=rmse, initial_yaw=float(initial_yaw),
-                        information=information, seconds=time.perf_counter() - start, peak=peak)
+                        information=information, peak=peak, seconds=time.perf_counter() - start)
 
 
 @dataclass(frozen=True)
