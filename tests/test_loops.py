@@ -115,6 +115,8 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     assert result.exit_code == 0, result.output
     answer = json.loads(result.output)
     assert len(answer["places"]) == 3 and answer["calibrated"] and answer["pose_source"] == "verified"
+    peaks = [p["verification"]["peak"] for p in answer["places"] if "verification" in p]
+    assert answer["ranked_by"] == "pose" and peaks and all(0 < peak <= 1 for peak in peaks)
     position, rotation = pose_errors(np.array(answer["pose"])[None], query.poses[4][None])
     assert position[0] < 0.3 and np.degrees(rotation[0]) < 1.0
     verified = [p["verification"]["confidence"] for p in answer["places"] if p["verification"]["verified"]]
