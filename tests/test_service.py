@@ -333,6 +333,19 @@ def test_a_build_job_without_rerank_makes_a_cosine_database_and_keeps_it(service
     assert done["state"] == "failed" and "ranks its queries by cosine alone" in done["error"]
 
 
+def test_a_build_job_keeps_place_scans_and_its_queries_rank_by_the_verified_pose(service):
+    street = write_street(service.data / "sequences/street", 4)
+    params = {"sequence": "street", "database": "p", "encoder": "scancontext", "place_scans": True}
+    job = service.post("/v1/jobs", json={"kind": "build", "params": params}).json()
+    done = wait_for(service, job["id"])
+    assert done["state"] == "succeeded" and done["result"]["place_scans_kept"] == 4, done
+    assert all(PlaceScans(service.data / "databases/p").has("street", frame) for frame in range(4))
+    body = (street / "velodyne" / "000002.bin").read_bytes()
+    result = service.post("/v1/databases/p/query", content=body, params={"top_n": 3}).json()
+    assert result["ranked_by"] == "pose" and result["matches"][0]["frame"] == 2
+    assert result["pose_estimates"]["verified"]["reference_id"] == result["matches"][0]["id"]
+
+
 def test_a_train_job_fine_tunes_the_bundled_weights(service):
     write_street(service.data / "sequences/street", 4, period=20.0)  # revisits 30 s apart can be validated
     params = {"encoder": "bspr", "sequences": ["street"], "init": "bundled", "epochs": 1, "steps_per_epoch": 1,

@@ -20,6 +20,7 @@ from lidarplace.evaluation.scoring import EvaluationError, evaluate_across_sessi
 from lidarplace.index.build import build_database
 from lidarplace.index.database import read_manifest
 from lidarplace.index.errors import DatabaseNotFoundError
+from lidarplace.index.place_scans import keep_place_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, Encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.sequence import Sequence, open_sequence
@@ -83,7 +84,11 @@ def run_build(params: BuildParams, context: Context) -> dict:
                             ray=context.settings.ray_address, workers=context.settings.ray_workers)
     if created:
         remember(path, encoder.name, params.options, context.settings)
-    return {"database": params.database, **asdict(result)}
+    kept = 0
+    if params.place_scans:
+        kept = keep_place_scans(path, sequence, params.session, progress=lambda done, total: context.progress(
+            done / max(total, 1), f"{done} of {total} place scans kept"))
+    return {"database": params.database, **asdict(result), "place_scans_kept": kept}
 
 
 def _times(sequence: Sequence, frame_period: float | None) -> np.ndarray:
