@@ -131,9 +131,9 @@ class BuildParams(BaseModel):
     session: str | None = Field(None, min_length=1, max_length=256)
     rerank: bool = Field(True, description="A new database re-ranks queries by the encoder's exact distance; "
                                            "false: by cosine alone. A database continued must keep its own.")
-    place_scans: bool = Field(False, description="Also keep a downsampled copy of each place's scan (about "
-                              "0.3 MB a place), so that queries are registered and their places ranked by the "
-                              "verified pose, as `lidarplace place-scans` does.")
+    place_scans: bool = Field(False, description="Also keep a downsampled copy of each place's scan (0.26-0.34 "
+                              "MB for a KITTI HDL-64 scan), so that queries are registered and their places "
+                              "ranked by the verified pose, as `lidarplace place-scans` does.")
 
 
 class EvaluateParams(BaseModel):
