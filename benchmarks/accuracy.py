@@ -21,7 +21,8 @@ its own distance (`scancontext`: the column-shift distance, as its reference; `b
 (bundled weights) or NAME=CHECKPOINT_FOLDER, either followed by encoder options, e.g. `scancontext,fov_deg=70.4`.
 
 `--pose-ranked` adds a row for each encoder that ranks as the service's query does once it registers: its
-LOCATE_K best places, the first VERIFY_TOP of them registered onto the query (`lidarplace.index.verify`,
+LOCATE_K best places, the first `--verify-top` of them registered onto the query (3, as `lidarplace locate`
+does; a HTTP query registers 1 unless it asks for more) (`lidarplace.index.verify`,
 uncalibrated, as in a database no one has calibrated), and where one verifies, the places nearest its pose
 among those and the ones around it (`lidarplace.index.localise`); a query's score stays its best descriptor
 distance.
@@ -64,7 +65,7 @@ PLACES = get_protocol("pnv")
 BREAK = 3600.0
 SHOWN_KINDS = ("same", "opposite", "lateral")
 DISTANCE_BANDS = (4.0, 10.0)  # metres: bands 0-4, 4-10 and 10-25 (pnv's positive radius)
-LOCATE_K, VERIFY_TOP = 5, 3  # the service's default top_n and verify_top
+LOCATE_K = 5  # the service's and `lidarplace locate`'s default top_n
 
 
 class Ranker:
@@ -81,9 +82,9 @@ class Ranker:
         self.by_pose = False
         self._encoded = {}
 
-    def pose_ranked(self) -> Ranker:
+    def pose_ranked(self, verify_top: int) -> Ranker:
         twin = copy.copy(self)
-        twin.spec, twin.by_pose = f"{self.spec}, nearest the verified pose", True
+        twin.spec, twin.by_pose, twin.verify_top = f"{self.spec}, nearest the verified pose", True, verify_top
         return twin
 
     def encode(self, sequence):
@@ -99,7 +100,7 @@ class Ranker:
             return search
         return pose_ranked_search(search or cosine_search(query[0], database[0]),
                                   self.encoder if self.reranks else None, query[0], database[0], query[1],
-                                  database[1], query_frames, db_frames)
+                                  database[1], query_frames, db_frames, self.verify_top)
 
 
 def cosine_search(queries: np.ndarray, database: np.ndarray):
@@ -132,15 +133,15 @@ class Frames:
 
 
 def pose_ranked_search(search, encoder, query_vectors, db_vectors, query_payloads, db_payloads,
-                       query_frames: Frames, db_frames: Frames):
-    """What `locate` answers: `search`'s LOCATE_K best, the first VERIFY_TOP registered and, where one verifies,
+                       query_frames: Frames, db_frames: Frames, verify_top: int = 3):
+    """What `locate` answers: `search`'s LOCATE_K best, the first `verify_top` registered and, where one verifies,
     the LOCATE_K nearest its pose of those and of the POSE_NEIGHBOURS best by cosine within POSE_NEIGHBOURHOOD
     (the rows a database search within that radius returns). Distances: the retrieved ones, ascending."""
 
     def ranked(row: int, allowed: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         ids, distances = search(row, allowed, max(k, LOCATE_K))
         matches = matches_of(row, ids, distances)
-        best = verify(query_frames.cloud(row), matches[:VERIFY_TOP], db_frames).best
+        best = verify(query_frames.cloud(row), matches[:verify_top], db_frames).best
         if best is not None:
             pose = best.world_T_query
             near = allowed[np.linalg.norm(db_frames.poses[allowed, :2, 3] - pose[:2, 3], axis=1) <= POSE_NEIGHBOURHOOD]
@@ -287,6 +288,7 @@ def main() -> None:
     parser.add_argument("--hku", action="store_true", help="also score the real hku_1 run")
     parser.add_argument("--pose-ranked", action="store_true",
                         help="also each encoder ranking nearest the verified pose first, as a service query does")
+    parser.add_argument("--verify-top", type=int, default=3, help="with --pose-ranked: places registered a query")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's); 1 when other jobs "
                         "share the cores, where two OpenMP threads each slow everything down")
     args = parser.parse_args()
@@ -296,7 +298,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     rankers = [Ranker(spec) for spec in args.encoders]
     if args.pose_ranked:
-        rankers = [twin for ranker in rankers for twin in (ranker, ranker.pose_ranked())]
+        rankers = [twin for ranker in rankers for twin in (ranker, ranker.pose_ranked(args.verify_top))]
 
     print("\n".join(HEADER))
     if args.worlds:
