@@ -21,11 +21,10 @@ its own distance (`scancontext`: the column-shift distance, as its reference; `b
 (bundled weights) or NAME=CHECKPOINT_FOLDER, either followed by encoder options, e.g. `scancontext,fov_deg=70.4`.
 
 `--pose-ranked` adds a row for each encoder that ranks as the service's query does once it registers: its
-LOCATE_K best places, the first `--verify-top` of them registered onto the query (3, as `lidarplace locate`
-does; a HTTP query registers 1 unless it asks for more) (`lidarplace.index.verify`,
-uncalibrated, as in a database no one has calibrated), and where one verifies, the places nearest its pose
-among those and the ones around it (`lidarplace.index.localise`); a query's score stays its best descriptor
-distance.
+LOCATE_K best places, the first `--verify-top` of them registered onto the query (default 3, as `lidarplace
+locate` does; a HTTP query registers 1 unless it asks for more) by `lidarplace.index.verify`, uncalibrated as in
+a database no one has calibrated, and where one verifies, the places nearest its pose among those and the ones
+around it (`lidarplace.index.localise`); a query's score stays its best descriptor distance.
 
     .venv/bin/python benchmarks/accuracy.py --worlds var/sim/heldout/* --encoders scancontext bspr logpr --hku
     .venv/bin/python benchmarks/accuracy.py --frames 300 --encoders scancontext ringkey --hku
@@ -79,12 +78,16 @@ class Ranker:
         self.encoder = get_encoder("scancontext" if name == "ringkey" else name, **encoder_options(options),
                                    **({"checkpoint": checkpoint} if checkpoint else {}))
         self.reranks = self.encoder.reranks and name != "ringkey"
-        self.by_pose = False
+        self.verify_top = None  # places registered a query where it ranks by the verified pose
         self._encoded = {}
+
+    @property
+    def by_pose(self) -> bool:
+        return self.verify_top is not None
 
     def pose_ranked(self, verify_top: int) -> Ranker:
         twin = copy.copy(self)
-        twin.spec, twin.by_pose, twin.verify_top = f"{self.spec}, nearest the verified pose", True, verify_top
+        twin.spec, twin.verify_top = f"{self.spec}, nearest the verified pose", verify_top
         return twin
 
     def encode(self, sequence):

@@ -48,11 +48,11 @@ RECIPE = dict(learning_rate=1e-4, steps_per_epoch=40, batch_size=16, branch_weig
               coarse_weight=0.0)
 
 
-def score(spec: str, checkpoint: Path | None, sequence, protocol) -> list[dict]:
+def score(spec: str, checkpoint: Path | None, sequence, protocol, frames: Frames) -> list[dict]:
+    """`frames`: the sequence's clouds for registration, shared by the encoders."""
     encoder = get_encoder(spec, **({"checkpoint": str(checkpoint)} if checkpoint else {}))
     vectors, payloads = encode_sequence(encoder, sequence, keep_payloads=encoder.reranks, progress=False)
     weights = str(checkpoint) if checkpoint else ("bundled" if isinstance(encoder, LearnedEncoder) else "-")
-    frames = Frames([sequence], {})
     rows = []
     for rerank, by_pose in product((False, True) if encoder.reranks else (False,), (False, True)):
         search = encoder_search(encoder, (vectors, payloads), (vectors, payloads), RERANK_CANDIDATES) \
@@ -95,8 +95,9 @@ def main() -> None:
         print(f"training (or resuming) took {(time.perf_counter() - start) / 60:.1f} minutes")
     protocol = get_protocol("kitti-logg3d", {"ignore_radius": None, "queries_from": args.until})
     print(protocol.describe())
-    rows = score("scancontext", None, sequence, protocol) + score("bspr", None, sequence, protocol) \
-        + score("bspr", checkpoint, sequence, protocol)
+    frames = Frames([sequence], {})
+    rows = [row for spec, weights in (("scancontext", None), ("bspr", None), ("bspr", checkpoint))
+            for row in score(spec, weights, sequence, protocol, frames)]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "finetune.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"\n{sequence.path.name}: queries after {args.until:g} s ({rows[0]['queries']} queries, "

@@ -64,8 +64,12 @@ class Located:
     apr_method: str | None = None
     seconds: dict = field(default_factory=dict)  # describe, search, registration, apr
     apr_scans: int = 0  # scans the APR pose came from: 1, or a window's
-    ranked_by: str = "descriptor"  # the order of `matches`: "descriptor", or "pose" (nearest the verified pose first)
     retrieved: list[Match] = field(default_factory=list)  # the places as the descriptor ranked them
+
+    @property
+    def ranked_by(self) -> str:
+        """The order of `matches`: "pose" (nearest the verified pose first) where one verified, else "descriptor"."""
+        return "pose" if self.pose_source.startswith("verified") else "descriptor"
 
 
 def check_pose_model_fits(database: PlaceDatabase, pose_model) -> None:
@@ -191,7 +195,7 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
         verification = replace(verification, candidates=verification.candidates + seeded.candidates,
                                seeded=len(seeded.candidates))
         best, source = seeded.best, "verified_near_apr"
-    retrieved, ranked_by = matches, "descriptor"
+    retrieved = matches
     if best is not None and best.world_T_query is not None:
         pose, confidence = best.world_T_query, best.confidence
         start = time.perf_counter()
@@ -199,7 +203,6 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
         seconds["search"] += time.perf_counter() - start
         known = {match.id for match in matches}
         matches = nearest_first(matches + [m for m in nearby if m.id not in known], pose)[:k]
-        ranked_by = "pose"
     elif apr_pose is not None:
         pose, source, confidence = apr_pose, "apr", float(apr_confidence)
     else:
@@ -208,7 +211,7 @@ def locate(database: PlaceDatabase, encoder: Encoder, points: np.ndarray, k: int
                                              else pose_model.calibrated)
     return Located(matches, verification, pose, source, confidence, apr_pose, apr_confidence, calibrated,
                    pose_model and pose_model.method, seconds, len(earlier) + 1 if pose_model is not None else 0,
-                   ranked_by, retrieved)
+                   retrieved)
 
 
 def nearest_first(matches: list[Match], world_T_query: np.ndarray) -> list[Match]:
