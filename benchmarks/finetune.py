@@ -1,14 +1,16 @@
 """bspr fine-tuned on a real drive, before and after: hku_1 by default.
 
 The drive is cut in time at `--until` seconds: the frames before it (`lidarplace scan slice`) fine-tune the
-bundled bspr weights, alone or mixed with the simulated worlds given by `--sim` (one-world batches, every world
-drawn equally often: with two simulated worlds a third of the batches are real); the frames after it are the
+bundled bspr weights (or `--init CHECKPOINT`, e.g. weights trained for a narrow field of view), alone or mixed
+with the simulated worlds given by `--sim` (one-world batches, every world drawn equally often: with two
+simulated worlds a third of the batches are real); the frames after it are the
 queries, scored against every frame at least 30 s older under kitti-logg3d without its ignore band
 (`ignore_radius=none`, `queries_from=UNTIL`), so that a wrong match counts as a false positive however small
 the scene. The trainer validates on the same queries, so the last epoch is scored, not the best one.
 
-Rows: ScanContext (ring key by cosine, and re-ranked by its column-shift distance), the bundled bspr weights and
-the fine-tuned ones (by cosine, and re-ranked by the match maps as a database query is; among the cosine top 25,
+Rows: ScanContext (ring key by cosine, and re-ranked by its column-shift distance; with `--fov-deg`, also with
+its sectors across that field of view), the bundled bspr weights, the `--init` ones if given, and the fine-tuned
+ones (by cosine, and re-ranked by the match maps as a database query is; among the cosine top 25,
 since the protocol's recall@25 needs that many); each also as a service query answers once a registration
 verifies its pose: the places nearest that pose first (`benchmarks/accuracy.py --pose-ranked`).
 
@@ -16,6 +18,7 @@ verifies its pose: the places nearest that pose first (`benchmarks/accuracy.py -
     .venv/bin/python benchmarks/finetune.py --out var/finetune/hku-sim --threads 1 \
         --sim var/sim/train2/urban-41-hdl64 var/sim/train2/forest-62-hdl64
     .venv/bin/python benchmarks/finetune.py --out var/finetune/hku --checkpoint var/finetune/hku/run  # score only
+    .venv/bin/python benchmarks/finetune.py --out var/finetune/hku-fov --threads 1 --init CHECKPOINT --fov-deg 70.4
 """
 
 from __future__ import annotations
@@ -48,11 +51,13 @@ RECIPE = dict(learning_rate=1e-4, steps_per_epoch=40, batch_size=16, branch_weig
               coarse_weight=0.0)
 
 
-def score(spec: str, checkpoint: Path | None, sequence, protocol, frames: Frames) -> list[dict]:
+def score(spec: str, checkpoint: Path | None, sequence, protocol, frames: Frames, **options) -> list[dict]:
     """`frames`: the sequence's clouds for registration, shared by the encoders."""
-    encoder = get_encoder(spec, **({"checkpoint": str(checkpoint)} if checkpoint else {}))
+    encoder = get_encoder(spec, **({"checkpoint": str(checkpoint)} if checkpoint else {}), **options)
     vectors, payloads = encode_sequence(encoder, sequence, keep_payloads=encoder.reranks, progress=False)
     weights = str(checkpoint) if checkpoint else ("bundled" if isinstance(encoder, LearnedEncoder) else "-")
+    fov = encoder.config.get("fov_deg", encoder.config.get("preprocess", {}).get("fov_deg", 360.0))
+    weights += f", {fov:g} deg" if fov < 360 else ""
     rows = []
     for rerank, by_pose in product((False, True) if encoder.reranks else (False,), (False, True)):
         search = encoder_search(encoder, (vectors, payloads), (vectors, payloads), RERANK_CANDIDATES) \
@@ -76,6 +81,8 @@ def main() -> None:
     parser.add_argument("--sim", nargs="*", type=Path, default=[], help="simulate outputs mixed into training")
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--checkpoint", type=Path, help="score these fine-tuned weights instead of training")
+    parser.add_argument("--init", type=Path, default=BUNDLED / "bspr", help="bspr weights to fine-tune")
+    parser.add_argument("--fov-deg", type=float, help="also score ScanContext across this field of view")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
     if args.threads:
@@ -88,7 +95,7 @@ def main() -> None:
             print(json.dumps(slice_sequence(sequence, before, until=args.until, progress=True)))
         checkpoint = args.out / "run"
         start = time.perf_counter()
-        train(TrainConfig(encoder="bspr", init=BUNDLED / "bspr", sequences=[before, *args.sim],
+        train(TrainConfig(encoder="bspr", init=args.init, sequences=[before, *args.sim],
                           validation=[args.sequence], validation_queries_from=args.until, out=checkpoint,
                           epochs=args.epochs, balanced_worlds=bool(args.sim), cache=args.out / "cache", **RECIPE),
               log=print)
@@ -96,8 +103,11 @@ def main() -> None:
     protocol = get_protocol("kitti-logg3d", {"ignore_radius": None, "queries_from": args.until})
     print(protocol.describe())
     frames = Frames([sequence], {})
-    rows = [row for spec, weights in (("scancontext", None), ("bspr", None), ("bspr", checkpoint))
-            for row in score(spec, weights, sequence, protocol, frames)]
+    runs = [("scancontext", None, {}), *([("scancontext", None, {"fov_deg": args.fov_deg})] if args.fov_deg else []),
+            ("bspr", None, {}), *([("bspr", args.init, {})] if args.init != BUNDLED / "bspr" else []),
+            ("bspr", checkpoint, {})]
+    rows = [row for spec, weights, options in runs
+            for row in score(spec, weights, sequence, protocol, frames, **options)]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "finetune.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"\n{sequence.path.name}: queries after {args.until:g} s ({rows[0]['queries']} queries, "

@@ -81,7 +81,8 @@ def train(
     option: list[str] = typer.Option([], help="Architecture option KEY=VALUE, e.g. dim=128 (repeatable)."),
     preprocess: list[str] = typer.Option([], help="Preprocessing option KEY=VALUE, e.g. points=512 (repeatable)."),
     init: Path = typer.Option(None, help="Start from this checkpoint instead of random weights (with its "
-                              "architecture and preprocessing: --option and --preprocess are refused)."),
+                              "architecture and preprocessing: --option is refused, --preprocess only takes the "
+                              "encoder's view options, e.g. fov_deg=70.4 for bspr)."),
     cache: Path = typer.Option(None, help="Folder of prepared clouds, shared between runs (default: OUT/cache)."),
     device: str = typer.Option(TRAINER["device"], help="cpu or cuda (cuda:N)."),
     threads: int = typer.Option(None, help="torch CPU threads (default: torch's)."),

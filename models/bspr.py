@@ -53,17 +53,18 @@ BSPR_DEFAULTS = {"dim": 256, "bev_width": 64, "bev_rings": 16, "frequencies": 8,
 
 
 class CircularConv(nn.Module):
-    """3x3 convolution over (ring, sector) images: circular padding along sectors, zeros along rings;
-    strides along rings only."""
+    """3x3 convolution over (ring, sector) images: circular padding along sectors (zeros where the sectors
+    span a field of view short of 360 degrees, `periodic` False), zeros along rings; strides along rings only."""
 
     def __init__(self, in_channels: int, out_channels: int, ring_stride: int = 1):
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, 3, stride=(ring_stride, 1))
         self.norm = nn.GroupNorm(4, out_channels)
+        self.periodic = True
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.pad(F.pad(x, (1, 1, 0, 0), mode="circular"), (0, 0, 1, 1))
-        return F.relu(self.norm(self.conv(x)))
+        x = F.pad(x, (1, 1, 0, 0), mode="circular" if self.periodic else "constant")
+        return F.relu(self.norm(self.conv(F.pad(x, (0, 0, 1, 1)))))
 
 
 class BEVBranch(nn.Module):
@@ -180,19 +181,49 @@ class BSPR(LearnedEncoder):
     network_defaults = BSPR_DEFAULTS
     preprocess_defaults = BSPR_PREPROCESS
 
-    @classmethod
-    def build_network(cls, network: dict[str, Any]) -> nn.Module:
-        return BSPRNet(**network)
+    view_options = ("fov_deg",)
+
+    def with_view(self, preprocess: dict[str, Any], view: dict[str, Any]) -> dict[str, Any]:
+        """`fov_deg`: degrees of azimuth the sensor sees ahead (+x), e.g. 70.4 for a Livox Avia (its sensor
+        profile's horizontal field of view); left out of the config at 360."""
+        fov = view.get("fov_deg", preprocess.get("fov_deg", 360.0))
+        if isinstance(fov, bool) or not isinstance(fov, int | float) or not 0 < fov <= 360:
+            raise EncoderError(f"fov_deg must be a number of degrees of azimuth in (0, 360], got {fov!r}")
+        kept = {key: value for key, value in preprocess.items() if key != "fov_deg"}
+        return kept if fov == 360 else {**kept, "fov_deg": float(fov)}
+
+    @property
+    def fov_deg(self) -> float:
+        return self.preprocess.get("fov_deg", 360.0)
+
+    def build_network(self, network: dict[str, Any]) -> nn.Module:
+        built = BSPRNet(**network)
+        for layer in built.bev.cnn:
+            layer.periodic = self.fov_deg == 360
+        return built
 
     def polar(self, cloud: np.ndarray) -> np.ndarray:
-        """(2, rings, sectors) float32: log(1 + voxel count) and highest z + height_offset (0 where empty)."""
+        """(2, rings, sectors) float32: log(1 + voxel count) and highest z + height_offset (0 where empty); the
+        sectors span the field of view."""
         options = self.preprocess
-        shape = {"rings": options["rings"], "sectors": options["sectors"], "max_range": options["polar_range"]}
+        shape = {"rings": options["rings"], "sectors": options["sectors"], "max_range": options["polar_range"],
+                 "fov_deg": self.fov_deg}
         density = polar_image(cloud, reduction="density", **shape)
         height = polar_image(cloud, reduction="max-height", height_offset=options["height_offset"], **shape)
         return np.stack([np.log1p(density), np.clip(height, 0.0, None) / 10.0]).astype(np.float32)
 
+    def in_view(self, cloud: np.ndarray) -> np.ndarray:
+        """The points of a prepared cloud within the field of view (all of them at 360 degrees)."""
+        if self.fov_deg == 360:
+            return cloud
+        inside = np.abs(np.degrees(np.arctan2(cloud[:, 1], cloud[:, 0]))) <= self.fov_deg / 2
+        if inside.sum() < self.preprocess["neighbours"]:
+            raise EncoderError(f"the scan has {int(inside.sum())} prepared points within its {self.fov_deg} degree "
+                               f"field of view ahead (+x); expected at least {self.preprocess['neighbours']}")
+        return cloud[inside]
+
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
+        cloud = self.in_view(cloud)
         points = farthest_point_sample(cloud, self.preprocess["points"], seed)
         neighbours, distances = knn(points, self.preprocess["neighbours"])
         return {"polar": self.polar(cloud), "points": points, "neighbours": neighbours, "distances": distances}
@@ -205,7 +236,9 @@ class BSPR(LearnedEncoder):
         return list(output["match"].to(torch.float16).cpu().numpy())
 
     def rerank(self, query_payload: np.ndarray, candidate_payloads: np.ndarray) -> Reranked:
-        """Distance 1 - cosine of the match maps at the best circular shift; the shift is the yaw."""
+        """Distance 1 - cosine of the match maps at the best circular shift; the shift is the yaw. Across a field
+        of view short of 360 degrees the shifts go up to half of it, not around, and what a shift moves out of
+        view counts as unmatched."""
         query, candidates = np.asarray(query_payload), np.asarray(candidate_payloads)
         shape = (self.config["network"]["match_channels"], self.config["network"]["bev_rings"],
                  self.preprocess["sectors"])
@@ -214,8 +247,9 @@ class BSPR(LearnedEncoder):
                                f"candidates, got shapes {query.shape} and {candidates.shape}")
         with torch.inference_mode():
             similarity, shift = aligned_similarity(torch.from_numpy(query.astype(np.float32)),
-                                                   torch.from_numpy(candidates.astype(np.float32)))
-        yaw = shift.numpy() * 2.0 * np.pi / shape[2]
+                                                   torch.from_numpy(candidates.astype(np.float32)),
+                                                   periodic=self.fov_deg == 360)
+        yaw = shift.numpy() * np.radians(self.fov_deg) / shape[2]
         return Reranked(distances=1.0 - similarity.double().numpy(), yaws=wrap_angle(yaw))
 
     def bev_descriptor(self, points: np.ndarray) -> np.ndarray:

@@ -35,15 +35,24 @@ class GeM(nn.Module):
         return x.clamp(min=self.eps).pow(self.p).mean(dim=1).pow(1.0 / self.p)
 
 
-def aligned_similarity(query: torch.Tensor, candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cosine similarity of (..., C, R, S) maps at the best circular shift along S, and that shift: the
-    correlation for every shift at once through the FFT. `query` broadcasts against `candidates`."""
+def aligned_similarity(query: torch.Tensor, candidates: torch.Tensor,
+                       periodic: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cosine similarity of (..., C, R, S) maps at the best shift along S, and that shift (candidate column
+    k + shift matches query column k): the correlation for every shift at once through the FFT. Circular
+    shifts when `periodic`; otherwise shifts of up to S // 2 either way over zeros, so that what a shift moves
+    out of the map counts as unmatched. `query` broadcasts against `candidates`."""
     sectors = query.shape[-1]
-    spectrum = torch.fft.rfft(candidates, dim=-1) * torch.conj(torch.fft.rfft(query, dim=-1))
-    correlation = torch.fft.irfft(spectrum.sum((-3, -2)), n=sectors, dim=-1)  # (..., S)
+    length = sectors if periodic else 2 * sectors
+    spectrum = torch.fft.rfft(candidates, n=length, dim=-1) * torch.conj(torch.fft.rfft(query, n=length, dim=-1))
+    correlation = torch.fft.irfft(spectrum.sum((-3, -2)), n=length, dim=-1)  # (..., length)
+    shifts = torch.arange(length)
+    if not periodic:
+        reach = sectors // 2
+        shifts = torch.cat([torch.arange(reach + 1), torch.arange(-reach, 0)])
+        correlation = torch.cat([correlation[..., :reach + 1], correlation[..., length - reach:]], dim=-1)
     norms = query.flatten(-3).norm(dim=-1) * candidates.flatten(-3).norm(dim=-1)
-    best, shift = correlation.max(-1)
-    return best / norms.clamp(min=1e-12), shift
+    best, index = correlation.max(-1)
+    return best / norms.clamp(min=1e-12), shifts[index]
 
 
 class NetVLAD(nn.Module):

@@ -9,6 +9,9 @@ Preprocessing is sensor-agnostic and declared in the config (`preprocess`):
 4. `network_inputs` (per encoder) turns a prepared cloud into the tensors of its branches, for example a
    point budget of `points` sampled from it and a polar BEV image.
 
+View options (`view_options`, e.g. bspr's `fov_deg`) are preprocessing that fits any checkpoint of the encoder,
+so they may be given with trained weights; every other option belongs to the checkpoint.
+
 Weights: `checkpoint=FOLDER` loads a checkpoint (see `lidarplace.models.checkpoint`); without one the bundled
 weights under `models/weights/<name>/` are used; when there are none, construction fails unless the caller
 asks for `weights="random"` (an untrained model, for tests and for starting a training run).
@@ -67,20 +70,30 @@ class LearnedEncoder(Encoder):
 
     network_defaults: dict[str, Any]
     preprocess_defaults: dict[str, Any] = PREPROCESS_DEFAULTS
+    view_options: tuple[str, ...] = ()  # preprocess options that any checkpoint of this encoder takes as given
 
     def __init__(self, checkpoint: str | Path | None = None, weights: str | None = None, device: str = "cpu",
                  **options: Any):
         loaded = self._load(checkpoint, weights)
+        preprocess = dict(options.pop("preprocess", {}))
+        view = {key: options.pop(key) if key in options else preprocess.pop(key)
+                for key in self.view_options if key in options or key in preprocess}
         if loaded is not None:
-            if options:
-                raise EncoderError(f"options {', '.join(sorted(options))} cannot change a trained "
-                                   f"{self.name} checkpoint; train a new one instead")
-            config = loaded.config
+            config = copy.deepcopy(loaded.config)
             self._check_config_keys(config, loaded.folder)
+            # its own recorded config (a database's identity) is no change
+            network = options.pop("network", config["network"])
+            changed = sorted(options) + [key for key in sorted(set(network) | set(config["network"]))
+                                         if network.get(key) != config["network"].get(key)]
+            changed += [key for key in sorted(preprocess) if preprocess[key] != config["preprocess"].get(key)]
+            if changed:
+                raise EncoderError(f"options {', '.join(changed)} cannot change a trained {self.name} checkpoint; "
+                                   "train a new one instead"
+                                   + (f" (it takes {', '.join(self.view_options)})" if self.view_options else ""))
         else:
-            preprocess = merged(self.preprocess_defaults, options.pop("preprocess", {}), "preprocess")
-            config = {"preprocess": preprocess, "network": merged(self.network_defaults, options, self.name),
-                      "weights": "random"}
+            config = {"preprocess": merged(self.preprocess_defaults, preprocess, "preprocess"),
+                      "network": merged(self.network_defaults, options, self.name), "weights": "random"}
+        config["preprocess"] = self.with_view(config["preprocess"], view)
         super().__init__(config, None if loaded is None else loaded.weights)
         self.preprocess = config["preprocess"]
         with torch.random.fork_rng():
@@ -90,6 +103,10 @@ class LearnedEncoder(Encoder):
             self.load_weights(loaded.state_dict(), loaded.folder)
         self.device = torch.device(device)
         self.network.to(self.device).eval()
+
+    def with_view(self, preprocess: dict[str, Any], view: dict[str, Any]) -> dict[str, Any]:
+        """The preprocess config with the view options given (encoders with view options override this)."""
+        return preprocess
 
     def _load(self, checkpoint, weights) -> Checkpoint | None:
         if weights not in (None, "random", "bundled"):
@@ -107,7 +124,8 @@ class LearnedEncoder(Encoder):
 
     def _check_config_keys(self, config: dict[str, Any], source: str | Path) -> None:
         for part, defaults in (("network", self.network_defaults), ("preprocess", self.preprocess_defaults)):
-            missing, unknown = sorted(set(defaults) - set(config[part])), sorted(set(config[part]) - set(defaults))
+            missing = sorted(set(defaults) - set(config[part]))
+            unknown = sorted(set(config[part]) - set(defaults) - set(self.view_options))
             if missing or unknown:
                 found = "; ".join(text for text in (missing and f"it lacks {', '.join(missing)}",
                                                     unknown and f"{self.name} has no {', '.join(unknown)}") if text)
@@ -124,10 +142,10 @@ class LearnedEncoder(Encoder):
                                f"({detail}); they were written by another version or for another config: "
                                "train them again") from None
 
-    @classmethod
     @abstractmethod
-    def build_network(cls, network: dict[str, Any]) -> nn.Module:
-        """The torch module; its forward takes the collated batch and returns a dict with 'descriptor'."""
+    def build_network(self, network: dict[str, Any]) -> nn.Module:
+        """The torch module (for this encoder's preprocessing); its forward takes the collated batch and returns a
+        dict with 'descriptor'."""
 
     @abstractmethod
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:

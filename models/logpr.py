@@ -158,8 +158,7 @@ class LoGPR(LearnedEncoder):
     network_defaults = LOGPR_DEFAULTS
     preprocess_defaults = {**PREPROCESS_DEFAULTS, "points": 1024}
 
-    @classmethod
-    def build_network(cls, network: dict[str, Any]) -> nn.Module:
+    def build_network(self, network: dict[str, Any]) -> nn.Module:
         return LoGPRNet(**network)
 
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:

@@ -9,7 +9,9 @@ Pixel conventions (all images are float32, indexed ``image[row, column]``):
   points outside ``[-extent, extent)`` on either axis are dropped.
 * Polar (``polar_image``): row = ring over the planar range ``sqrt(x^2 + y^2)`` in ``[0, max_range)``,
   ``rings`` equal bins; column = sector over the azimuth ``atan2(y, x)`` in ``[-pi, pi)``, ``sectors`` equal
-  bins, column 0 starting at -pi. Rotating a cloud by k sectors of yaw rolls the image by k columns.
+  bins, column 0 starting at -pi. Rotating a cloud by k sectors of yaw rolls the image by k columns. With a
+  field of view ``fov_deg`` below 360 the sectors span ``[-fov/2, fov/2]`` (column 0 at -fov/2, to the right)
+  and points outside it are dropped.
 * Range image (``range_image``): APR-BiCA eqs. (2)-(3), ``u = 1/2 (1 - yaw / pi) W`` (column) and
   ``v = (1 - (pitch + f_down) / f) H`` (row), with the field of view from a sensor profile: row 0 is the top of
   the vertical field of view, column 0 is yaw = +pi (behind, to the left) and yaw = 0 (forward) is column W/2.
@@ -75,14 +77,25 @@ def bev_max_height(
     return _max_per_cell(cells, heights, size * size, empty).reshape(size, size)
 
 
-def polar_cells(points: np.ndarray, rings: int, sectors: int, max_range: float) -> np.ndarray:
-    """The polar cell (ring * sectors + sector) of each point, equal rings out to `max_range`, sectors from -pi;
-    -1 at or beyond `max_range`."""
+def polar_cells(points: np.ndarray, rings: int, sectors: int, max_range: float,
+                fov_deg: float = 360.0) -> np.ndarray:
+    """The polar cell (ring * sectors + sector) of each point, equal rings out to `max_range`; -1 at or beyond
+    `max_range`. With 360 degrees the sectors go around from -pi; with less (a sensor that sees only ahead)
+    they span the `fov_deg` degrees centred on +x, and a point outside that view is -1 as well."""
+    if not 0 < fov_deg <= 360:
+        raise ValueError(f"fov_deg must be in (0, 360] degrees of azimuth, got {fov_deg}")
     xy = np.asarray(points)[:, :2].astype(np.float64)
     radius = np.hypot(xy[:, 0], xy[:, 1])
     ring = np.floor(radius / max_range * rings).astype(np.int64)
-    sector = np.floor((np.arctan2(xy[:, 1], xy[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
-    return np.where(radius < max_range, ring * sectors + sector, -1)
+    azimuth = np.arctan2(xy[:, 1], xy[:, 0])
+    inside = radius < max_range
+    if fov_deg < 360:
+        fov = np.radians(fov_deg)
+        inside &= np.abs(azimuth) <= fov / 2
+        sector = np.clip(np.floor((azimuth / fov + 0.5) * sectors).astype(np.int64), 0, sectors - 1)
+    else:
+        sector = np.floor((azimuth + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
+    return np.where(inside, ring * sectors + sector, -1)
 
 
 def polar_image(
@@ -92,18 +105,20 @@ def polar_image(
     max_range: float = 80.0,
     reduction: str = "max-height",
     height_offset: float = 0.0,
+    fov_deg: float = 360.0,
 ) -> np.ndarray:
     """Ring x sector image, (rings, sectors) float32 (defaults: ScanContext's 20 x 60 over 80 m).
 
     ``reduction`` is ``"max-height"`` (highest ``z + height_offset`` of a bin, 0 where empty, as in
-    ScanContext) or ``"density"`` (number of points in the bin).
+    ScanContext) or ``"density"`` (number of points in the bin). ``fov_deg`` below 360 spreads the sectors
+    over that field of view ahead (+x) instead of all around (`polar_cells`).
     """
     points = as_cloud(points)
     if rings <= 0 or sectors <= 0 or not max_range > 0:
         raise ValueError(f"rings, sectors and max_range must be positive; got {rings}, {sectors}, {max_range}")
     if reduction not in ("max-height", "density"):
         raise ValueError(f"unknown reduction {reduction!r}; expected 'max-height' or 'density'")
-    cells = polar_cells(points, rings, sectors, max_range)
+    cells = polar_cells(points, rings, sectors, max_range, fov_deg)
     inside = cells >= 0
     cells = cells[inside]
     if reduction == "density":

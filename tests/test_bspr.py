@@ -9,7 +9,7 @@ from lidarplace.models import learned
 from lidarplace.models.bspr import BSPR, local_shape
 from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import EncoderError, available_encoders, encoder_from_identity, get_encoder
-from lidarplace.models.layers import knn
+from lidarplace.models.layers import aligned_similarity, knn
 from lidarplace.scans.io import read_scan
 from lidarplace.scans.synthetic import simulate
 
@@ -203,3 +203,70 @@ def test_a_database_identity_rebuilds_the_bundled_encoder(bundled):
     assert encoder_from_identity(bundled.identity).config_hash == bundled.config_hash
     with pytest.raises(EncoderError, match="config hash 000000000000"):
         encoder_from_identity(bundled.identity | {"config_hash": "0" * 64})
+
+
+# --- a field of view short of 360 degrees (fov_deg) ------------------------------------------------------------
+
+
+def ahead(scan: np.ndarray, half_angle: float = 35.2) -> np.ndarray:
+    """The points of a spinning scan that a forward-looking sensor of 70.4 degrees would see."""
+    return scan[np.abs(np.degrees(np.arctan2(scan[:, 1], scan[:, 0]))) <= half_angle]
+
+
+def test_shifts_across_a_field_of_view_do_not_wrap_around():
+    rng = np.random.default_rng(0)
+    query = torch.from_numpy(rng.random((4, 16, 96)).astype(np.float32))
+    shifted = torch.zeros_like(query)
+    shifted[..., 10:] = query[..., :-10]  # candidate column k + 10 holds query column k; 10 fall out of view
+    similarity, shift = aligned_similarity(query, shifted[None], periodic=False)
+    assert int(shift[0]) == 10
+    assert float(similarity[0]) < 1.0 - 1e-3  # the columns shifted out count as unmatched
+    rolled = torch.roll(query, 30, dims=-1)
+    _, circular = aligned_similarity(query, rolled[None])
+    assert int(circular[0]) == 30
+    far = torch.zeros_like(query)
+    far[..., 60:] = query[..., :36]  # 60 columns: beyond half the view, not tried
+    _, linear = aligned_similarity(query, far[None], periodic=False)
+    assert abs(int(linear[0])) <= 48
+
+
+def test_a_field_of_view_changes_the_grid_the_convolutions_and_the_identity(bundled, kitti):
+    narrow = get_encoder("bspr", fov_deg=70.4)
+    assert narrow.preprocess["fov_deg"] == 70.4 and narrow.config_hash != bundled.config_hash
+    assert not any(layer.periodic for layer in narrow.network.bev.cnn)
+    assert all(layer.periodic for layer in bundled.network.bev.cnn)
+    assert get_encoder("bspr", fov_deg=360).config_hash == bundled.config_hash  # 360 is left out of the config
+    inputs = narrow.network_inputs(narrow.prepare(kitti[0]), 0)
+    azimuth = np.degrees(np.arctan2(inputs["points"][:, 1], inputs["points"][:, 0]))
+    assert np.abs(azimuth).max() <= 35.2 + 1e-3  # the sparse branch sees only the view too
+    assert (inputs["polar"][0] > 0).mean(axis=0).min() > 0  # every sector of the view holds points
+    assert encoder_from_identity(narrow.identity).config_hash == narrow.config_hash
+
+
+def test_rerank_across_a_field_of_view_finds_the_yaw(kitti):
+    narrow = get_encoder("bspr", fov_deg=70.4)
+    scan, other = kitti
+    sector = 70.4 / narrow.preprocess["sectors"]
+    for yaw_deg in (-12.0, 0.0, 9.0):
+        # what the sensor sees after turning by yaw: the spinning scan rotated, then cut to the view
+        query, same, elsewhere = narrow.describe_batch([ahead(scan), ahead(rotate_yaw(scan, np.radians(yaw_deg))),
+                                                        ahead(other)])
+        reranked = narrow.rerank(query.payload, np.stack([same.payload, elsewhere.payload]))
+        assert reranked.distances[0] < reranked.distances[1], reranked.distances
+        assert abs(np.degrees(reranked.yaws[0]) - yaw_deg) <= 2 * sector, (yaw_deg, np.degrees(reranked.yaws[0]))
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"fov_deg": 0}, r"fov_deg must be a number of degrees of azimuth in \(0, 360\], got 0"),
+    ({"fov_deg": "wide"}, "fov_deg must be a number"),
+    ({"points": 512}, "options points cannot change a trained bspr checkpoint.*it takes fov_deg"),
+])
+def test_bad_field_of_view_options(options, message):
+    with pytest.raises(EncoderError, match=message):
+        get_encoder("bspr", **options)
+
+
+def test_a_scan_with_nothing_in_view_is_refused(kitti):
+    behind = kitti[0][kitti[0][:, 0] < -5]
+    with pytest.raises(EncoderError, match="within its 70.4 degree field of view ahead"):
+        get_encoder("bspr", weights="random", fov_deg=70.4, **TINY).describe(behind)

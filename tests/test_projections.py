@@ -99,11 +99,22 @@ def test_polar_max_height_adds_the_offset_and_leaves_empty_bins_at_zero():
     assert image[2, 30] == pytest.approx(1.73) and np.count_nonzero(image) == 1
 
 
+def test_polar_sectors_across_a_field_of_view_ahead():
+    fov = 70.0  # 60 sectors of 70/60 degrees from -35 (right) to +35 (left)
+    points = cloud(spherical(10.5, 0.0, 0.0), spherical(10.5, np.radians(34.9), 0.0),
+                   spherical(10.5, np.radians(-34.9), 0.0), spherical(10.5, np.radians(35.5), 0.0),
+                   spherical(10.5, np.pi, 0.0))
+    image = polar_image(points, reduction="density", fov_deg=fov)
+    assert image[2, 30] == 1 and image[2, 59] == 1 and image[2, 0] == 1 and image.sum() == 3
+
+
 def test_polar_options_are_checked():
     with pytest.raises(ValueError, match="unknown reduction 'mean'"):
         polar_image(cloud([1, 0, 0]), reduction="mean")
     with pytest.raises(ValueError, match="positive"):
         polar_image(cloud([1, 0, 0]), rings=0)
+    with pytest.raises(ValueError, match=r"fov_deg must be in \(0, 360\]"):
+        polar_image(cloud([1, 0, 0]), fov_deg=0)
 
 
 # --- range image ------------------------------------------------------------------------------------------

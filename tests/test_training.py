@@ -236,3 +236,18 @@ def test_cli_train_and_bad_options(world, tmp_path):
     missing = runner.invoke(app, ["train", "--encoder", "bspr", "--sequences", str(tmp_path / "nowhere"),
                                   "--out", str(tmp_path / "x")])
     assert missing.exit_code == 2 and "not a folder" in missing.output
+
+
+def test_a_checkpoint_fine_tunes_for_a_narrow_field_of_view(world, tmp_path):
+    """--init with the view option fov_deg: the network's polar grid and match maps span the view, the saved
+    weights keep it, and random yaws and flips (which would turn the view away from the points) are off."""
+    train(_config(world, tmp_path / "wide", 1), log=lambda line: None)
+    lines = []
+    config = _config(world, tmp_path / "narrow", 1).model_copy(
+        update={"init": tmp_path / "wide", "network": {}, "preprocess": {"fov_deg": 70.4}})
+    result = train(config, log=lines.append)
+    assert any("70.4 degree field of view: no random yaw or flips" in line for line in lines), lines
+    assert np.isfinite(result["history"][0]["loss"])
+    narrow = get_encoder("bspr", checkpoint=tmp_path / "narrow")
+    assert narrow.preprocess["fov_deg"] == 70.4 and not any(layer.periodic for layer in narrow.network.bev.cnn)
+    assert "fov_deg" not in get_encoder("bspr", checkpoint=tmp_path / "wide").preprocess

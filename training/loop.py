@@ -31,6 +31,7 @@ the cosine alone); the checkpoint folder `out` then holds the last epoch, `out/b
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -254,6 +255,12 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         f"revisit), {len(validation)} validation frames, {encoder.parameter_count} parameters")
     loss_function = LOSSES[config.loss]
     options = {"margin": config.margin} if config.loss == "triplet" else {}
+    periodic_maps = getattr(encoder, "fov_deg", 360.0) == 360  # match maps of a narrow view do not wrap around
+    augmentation = config.augmentation
+    if not periodic_maps and (augmentation.yaw or augmentation.flip):
+        augmentation = dataclasses.replace(augmentation, yaw=False, flip=0.0)
+        log(f"a {encoder.fov_deg:g} degree field of view: no random yaw or flips (they would turn the view away "
+            "from the scan's points)")
 
     def batch_loss(output: dict, masks: tuple[np.ndarray, np.ndarray]) -> torch.Tensor:
         positive, negative = (torch.from_numpy(mask).to(encoder.device) for mask in masks)
@@ -261,14 +268,15 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         for branch in output["branches"]:
             loss = loss + config.branch_weight * loss_function(branch, positive, negative, **options)
         if "match" in output and config.match_weight:
-            loss = loss + config.match_weight * aligned_triplet(output["match"], positive, negative, config.margin)
+            loss = loss + config.match_weight * aligned_triplet(output["match"], positive, negative, config.margin,
+                                                                periodic_maps)
         return loss
 
     def ordered_loss(output: dict, index: np.ndarray) -> torch.Tensor:
         metres, same_world = (torch.from_numpy(array).to(encoder.device) for array in pair_geometry(frames, index))
         terms = [torch.cdist(output["descriptor"], output["descriptor"])]
         if "match" in output and config.match_weight:
-            terms.append(aligned_distances(output["match"]))
+            terms.append(aligned_distances(output["match"], periodic_maps))
         return sum(ordered_triplets(distance, metres, same_world, config.coarse_positive_radius, config.ordered_gap,
                                     config.ordered_margin) for distance in terms)
 
@@ -280,7 +288,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         for _ in tqdm(range(config.steps_per_epoch), desc=f"epoch {epoch}/{config.epochs}", unit="step",
                       disable=not config.progress, leave=False):
             index = sampler.batch(config.batch_size, rng)
-            samples = [encoder.network_inputs(config.augmentation(frames.clouds[i], rng), int(rng.integers(2**31)))
+            samples = [encoder.network_inputs(augmentation(frames.clouds[i], rng), int(rng.integers(2**31)))
                        for i in index]
             output = encoder.network(encoder.collate(samples))
             loss = batch_loss(output, pair_masks(frames, index, config.positive_radius, config.negative_radius))

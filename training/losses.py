@@ -5,8 +5,9 @@ neither (between the positive and negative radii) do not count.
 
 - `batch_hard_triplet`: for each anchor with a positive and a negative in the batch, its farthest positive
   and nearest negative (Euclidean distance of the descriptors), hinge with `margin` (Hermans et al. 2017).
-- `aligned_triplet`: the same on match maps compared at their best circular shift
-  (`lidarplace.models.layers.aligned_similarity`), the distance of unit vectors sqrt(2 - 2 cos).
+- `aligned_triplet`: the same on match maps compared at their best shift, circular unless the maps span a
+  field of view short of 360 degrees (`lidarplace.models.layers.aligned_similarity`), the distance of unit
+  vectors sqrt(2 - 2 cos).
 - `multi_similarity`: Wang et al. 2019 with their pair mining (epsilon) and weighting (alpha, beta, lambda).
 - `ordered_triplets`: every triplet (a, p, n) of one world with p within `radius` metres of a and n at least
   `gap` metres farther from a than p, hinge with `margin` on their descriptor distances (mean over those
@@ -26,15 +27,15 @@ def batch_hard_triplet(descriptors: torch.Tensor, positive: torch.Tensor, negati
     return hard_triplet_of_distances(torch.cdist(descriptors, descriptors), positive, negative, margin)
 
 
-def aligned_distances(maps: torch.Tensor) -> torch.Tensor:
-    """(B, B) distances sqrt(2 - 2 cos) of unit match maps at their best circular shift."""
-    similarity, _ = aligned_similarity(maps[:, None], maps[None, :])
+def aligned_distances(maps: torch.Tensor, periodic: bool = True) -> torch.Tensor:
+    """(B, B) distances sqrt(2 - 2 cos) of unit match maps at their best shift (circular when `periodic`)."""
+    similarity, _ = aligned_similarity(maps[:, None], maps[None, :], periodic)
     return (2.0 - 2.0 * similarity).clamp(min=1e-8).sqrt()
 
 
 def aligned_triplet(maps: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor,
-                    margin: float = 0.2) -> torch.Tensor:
-    return hard_triplet_of_distances(aligned_distances(maps), positive, negative, margin)
+                    margin: float = 0.2, periodic: bool = True) -> torch.Tensor:
+    return hard_triplet_of_distances(aligned_distances(maps, periodic), positive, negative, margin)
 
 
 def hard_triplet_of_distances(distance: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor,
