@@ -104,6 +104,22 @@ def polar_figure(points: np.ndarray, height_offset: float, path: Path):
     plt.close(figure)
 
 
+def livox_polar_figure(points: np.ndarray, fov_deg: float, path: Path):
+    """bspr's polar density image of a Livox scan on a 360-degree grid and on one across the sensor's view."""
+    figure, axes = plt.subplots(1, 2, figsize=(14, 3.6))
+    for axis, fov in zip(axes, (360.0, fov_deg), strict=True):
+        image = np.log1p(polar_image(points, rings=32, sectors=96, reduction="density", fov_deg=fov))
+        span = "-180..180 deg" if fov == 360 else f"{-fov / 2:g}..{fov / 2:g} deg"
+        filled = np.count_nonzero(image.any(axis=0))
+        _show(axis, image, f"hku_1 keyframe {LIVOX_FRAME}, log(1 + count): 96 sectors over {span}, {filled} filled",
+              cmap="viridis", aspect="auto")
+        axis.set_xlabel("sector")
+        axis.set_ylabel("ring (2.5 m each)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
@@ -133,6 +149,8 @@ def main():
         arguments.out / "preprocess_ground.png",
     )
     polar_figure(kitti, hdl64.mounting_height, arguments.out / "preprocess_polar_kitti.png")
+    livox_polar_figure(keyframe, round(float(np.degrees(avia.horizontal_fov)), 3),
+                       arguments.out / "preprocess_polar_livox.png")
     for path in sorted(arguments.out.glob("preprocess_*.png")):
         print(path)
 

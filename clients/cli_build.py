@@ -9,10 +9,10 @@ import typer
 from tqdm import tqdm
 
 from lidarplace.clients.errors import INPUT_ERRORS, UsageError
-from lidarplace.clients.options import encoder_options
+from lidarplace.clients.options import echo_warning, encoder_for_sensor, encoder_options
 from lidarplace.index.build import build_database
 from lidarplace.index.errors import DatabaseError
-from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError, get_encoder
+from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError
 
 BUILD_ERRORS = (DatabaseError, EncoderError, UsageError, *INPUT_ERRORS)
 
@@ -25,6 +25,8 @@ def build(
     batch_size: int = typer.Option(32, min=1, help="Frames encoded and committed together."),
     session: str = typer.Option(None, help="Session name of the places (default: the sequence folder's name)."),
     option: list[str] = typer.Option([], help="Encoder option KEY=VALUE, e.g. mounting_height=1.73 (repeatable)."),
+    sensor: str = typer.Option(None, help="Sensor profile of the scans (lidarplace scan info names it): one that "
+                               "sees less than 360 degrees (livox-avia) sets the encoder's fov_deg."),
     rerank: bool = typer.Option(True, help="A new database ranks queries by the encoder's own exact distance "
                                 "where it has one (bspr's match maps, ScanContext's column shifts); --no-rerank "
                                 "ranks by the descriptors' cosine alone (better for a bspr fine-tuned on a "
@@ -46,7 +48,7 @@ def build(
             raise UsageError("--index milvus needs --milvus-uri URI, and --milvus-uri goes with --index milvus")
         if ray_workers is not None and ray is None:
             raise UsageError("--ray-workers sets the workers of --ray; pass --ray local, auto or HOST:PORT too")
-        chosen = get_encoder(encoder, **encoder_options(option))
+        chosen = encoder_for_sensor(encoder, encoder_options(option), sensor, echo_warning)
         with tqdm(desc="build", unit="frame", disable=None) as bar:
 
             def advance(frames: int, total: int) -> None:

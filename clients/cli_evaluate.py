@@ -10,7 +10,7 @@ import numpy as np
 import typer
 
 from lidarplace.clients.errors import INPUT_ERRORS, UsageError
-from lidarplace.clients.options import encoder_options
+from lidarplace.clients.options import echo_warning, encoder_for_sensor, encoder_options
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.groundtruth import (
     GroundTruthError,
@@ -23,7 +23,7 @@ from lidarplace.evaluation.report import build_manifest, file_sha256, summary_li
 from lidarplace.evaluation.retrieval import RetrievalError, Search
 from lidarplace.evaluation.scoring import EvaluationError, Session, evaluate_session_pairs, evaluate_within_sequence
 from lidarplace.index.cluster import ClusterError
-from lidarplace.models.encoder import EncoderError, get_encoder
+from lidarplace.models.encoder import EncoderError
 from lidarplace.scans.poses import read_kitti_poses, read_times
 from lidarplace.scans.sequence import Sequence, SequenceError, open_sequence
 
@@ -141,6 +141,8 @@ def evaluate(
     out: Path = typer.Option(..., help="Report folder: report.json, queries.csv, pr_curve.png, recall_at_n.png."),
     encoder: str = typer.Option(None, help="Encode every frame with this encoder (e.g. scancontext)."),
     encoder_option: list[str] = typer.Option([], help="Encoder config field, KEY=VALUE (repeatable)."),
+    sensor: str = typer.Option(None, help="With --encoder: the scans' sensor profile; one that sees less than "
+                               "360 degrees (livox-avia) sets the encoder's fov_deg."),
     rerank: bool = typer.Option(False, help="Rank by the encoder's own exact distance (ScanContext's "
                                             "column-shift distance) over cosine candidates."),
     candidates: int = typer.Option(10, min=1, help="Cosine candidates re-ranked with --rerank."),
@@ -173,7 +175,8 @@ def evaluate(
         sequences = [open_sequence(path) for path in paths]
         if len({s.name for s in sequences}) != len(sequences):
             raise UsageError(f"sessions need distinct folder names, got {[s.name for s in sequences]}")
-        model = get_encoder(encoder, **encoder_options(encoder_option)) if encoder else None
+        model = encoder_for_sensor(encoder, encoder_options(encoder_option), sensor,
+                                   echo_warning) if encoder else None
         if model is not None and rerank and not model.reranks:
             raise UsageError(f"encoder {encoder!r} has no exact distance of its own; drop --rerank")
         out.mkdir(parents=True, exist_ok=True)

@@ -1,10 +1,15 @@
-"""Parsing KEY=VALUE command-line options."""
+"""Parsing KEY=VALUE command-line options, and the encoder they and a sensor profile give."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 
-from lidarplace.models.encoder import EncoderError
+import numpy as np
+import typer
+
+from lidarplace.models.encoder import Encoder, EncoderError, get_encoder
+from lidarplace.scans.sensors import get_sensor
 
 
 def encoder_options(pairs: list[str]) -> dict:
@@ -19,3 +24,25 @@ def encoder_options(pairs: list[str]) -> dict:
         except json.JSONDecodeError:
             options[key.strip()] = value.strip()
     return options
+
+
+def encoder_for_sensor(name: str, options: dict, sensor: str | None, warn: Callable[[str], None]) -> Encoder:
+    """The encoder `name` with `options`; for a `sensor` profile that sees less than 360 degrees around (a
+    Livox Avia: 70.4), with that field of view as `fov_deg` unless the options set one. An encoder that takes
+    no field of view (logpr) is built without it, and `warn` says so."""
+    if sensor is None:
+        return get_encoder(name, **options)
+    fov_deg = round(float(np.degrees(get_sensor(sensor).horizontal_fov)), 3)
+    if fov_deg >= 360 or "fov_deg" in options:
+        return get_encoder(name, **options)
+    try:
+        return get_encoder(name, **options, fov_deg=fov_deg)
+    except EncoderError:
+        encoder = get_encoder(name, **options)
+        warn(f"encoder {name!r} takes no field of view: it encodes the {sensor} scans ({fov_deg:g} degrees "
+             "ahead) as if they came from all around")
+        return encoder
+
+
+def echo_warning(message: str) -> None:
+    typer.echo(f"warning: {message}", err=True)

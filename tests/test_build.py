@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lidarplace.clients.cli import app
+from lidarplace.clients.options import encoder_for_sensor
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.build import build_database
 from lidarplace.models.checkpoint import save_checkpoint
@@ -143,3 +144,31 @@ def test_a_database_built_from_a_checkpoint_is_located_with_its_encoder_option(s
                                   "--encoder-option", f"checkpoint={tmp_path / 'ckpt'}"])
     assert located.exit_code == 0, located.output
     assert json.loads(located.stdout)["places"][0]["frame"] == 100
+
+
+def test_a_narrow_sensor_gives_the_encoder_its_field_of_view(sequence, tmp_path):
+    result, report = build("--sequence", sequence, "--db", tmp_path / "db", "--encoder", "scancontext", "--every", 50,
+                           "--sensor", "livox-avia")
+    assert result.exit_code == 0, result.output
+    with PlaceDatabase.open(tmp_path / "db") as db:
+        assert db.manifest["encoder"]["config"]["fov_deg"] == 70.4
+    result, _ = build("--sequence", sequence, "--db", tmp_path / "db2", "--encoder", "scancontext", "--every", 50,
+                      "--sensor", "livox-avia", "--option", "fov_deg=90")  # an option given wins
+    with PlaceDatabase.open(tmp_path / "db2") as db:
+        assert db.manifest["encoder"]["config"]["fov_deg"] == 90
+    result, _ = build("--sequence", sequence, "--db", tmp_path / "db3", "--encoder", "scancontext", "--every", 50,
+                      "--sensor", "hdl64")  # sees all around: nothing changes
+    with PlaceDatabase.open(tmp_path / "db3") as db:
+        assert "fov_deg" not in db.manifest["encoder"]["config"]
+    result, _ = build("--sequence", sequence, "--db", tmp_path / "db4", "--sensor", "avia")
+    assert result.exit_code == 2 and "unknown sensor profile 'avia'" in result.output
+    assert not (tmp_path / "db4").exists()
+
+
+def test_an_encoder_without_a_field_of_view_is_built_without_one_and_says_so():
+    warnings = []
+    encoder = encoder_for_sensor("logpr", {}, "livox-avia", warnings.append)
+    assert encoder.name == "logpr" and "fov_deg" not in encoder.preprocess
+    assert warnings == ["encoder 'logpr' takes no field of view: it encodes the livox-avia scans (70.4 degrees "
+                        "ahead) as if they came from all around"]
+    assert encoder_for_sensor("bspr", {}, "livox-avia", warnings.append).preprocess["fov_deg"] == 70.4
