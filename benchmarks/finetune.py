@@ -8,10 +8,11 @@ queries, scored against every frame at least 30 s older under kitti-logg3d witho
 (`ignore_radius=none`, `queries_from=UNTIL`), so that a wrong match counts as a false positive however small
 the scene. The trainer validates on the same queries, so the last epoch is scored, not the best one.
 
-Rows: ScanContext (ring key by cosine, and re-ranked by its column-shift distance; with `--fov-deg`, also with
-its sectors across that field of view), the bundled bspr weights, the `--init` ones if given, and the fine-tuned
-ones (by cosine, and re-ranked by the match maps as a database query is; among the cosine top 25,
-since the protocol's recall@25 needs that many); each also as a service query answers once a registration
+`--fov-deg F` fine-tunes across that field of view (bspr's view option `fov_deg`; weights trained for a view keep
+theirs without it). Rows: ScanContext (ring key by cosine, and re-ranked by its column-shift distance; with
+`--fov-deg`, also with its sectors across that field of view), the bundled bspr weights, the `--init` ones if
+given, and the fine-tuned ones (by cosine, and re-ranked by the match maps as a database query is; among the
+cosine top 25, since the protocol's recall@25 needs that many); each also as a service query answers once a registration
 verifies its pose: the places nearest that pose first (`benchmarks/accuracy.py --pose-ranked`).
 
     .venv/bin/python benchmarks/finetune.py --out var/finetune/hku --threads 1
@@ -82,7 +83,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--checkpoint", type=Path, help="score these fine-tuned weights instead of training")
     parser.add_argument("--init", type=Path, default=BUNDLED / "bspr", help="bspr weights to fine-tune")
-    parser.add_argument("--fov-deg", type=float, help="also score ScanContext across this field of view")
+    parser.add_argument("--fov-deg", type=float, help="fine-tune across this field of view (bspr's fov_deg) and "
+                        "also score ScanContext across it")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
     if args.threads:
@@ -95,7 +97,8 @@ def main() -> None:
             print(json.dumps(slice_sequence(sequence, before, until=args.until, progress=True)))
         checkpoint = args.out / "run"
         start = time.perf_counter()
-        train(TrainConfig(encoder="bspr", init=args.init, sequences=[before, *args.sim],
+        view = {"fov_deg": args.fov_deg} if args.fov_deg else {}
+        train(TrainConfig(encoder="bspr", init=args.init, preprocess=view, sequences=[before, *args.sim],
                           validation=[args.sequence], validation_queries_from=args.until, out=checkpoint,
                           epochs=args.epochs, balanced_worlds=bool(args.sim), cache=args.out / "cache", **RECIPE),
               log=print)
