@@ -1,0 +1,32 @@
+"""glibc's malloc, told to keep the memory of freed tensors for the next ones.
+
+By default glibc serves every block above a dynamic threshold (128 KiB to start) with its own `mmap` and gives
+it back to the kernel when freed, and trims the heap's free top above 128 KiB. A forward pass of bspr allocates
+and frees dozens of tensors of 1-3 MB (the (1024, 12, 64) neighbourhood features), so each one is faulted in
+page by page, zeroed by the kernel, every time. Raising both thresholds keeps those pages in the heap: on the
+KITTI 00 scan 000094, bspr's `describe` took 63-81 ms against 91-117 ms, with 61k minor page faults in the
+whole run against 134k, the same peak memory (throwaway A/B script, one torch thread, machine shared with two
+trainings; idle figures: `benchmarks/encode_speed.py`). The cost is that a process's resident memory stays at
+its peak instead of shrinking after a burst.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters, from glibc's malloc.h
+MMAP_THRESHOLD = 32 * 1024 * 1024  # glibc's ceiling for it on 64-bit systems
+TRIM_THRESHOLD = 1024 * 1024 * 1024
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Raise glibc's mmap and trim thresholds for this process (once); False where the C library is not glibc."""
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError, TypeError):  # not glibc (musl, macOS), or no C library found
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
