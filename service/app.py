@@ -14,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 import lidarplace
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.service.databases import Databases
 from lidarplace.service.demo import create_demo, is_first_start
 from lidarplace.service.errors import install_error_handlers
@@ -30,6 +31,7 @@ UI = Path(__file__).resolve().parent / "ui"  # the page: plain HTML, CSS and Jav
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     one_torch_thread_by_default()
+    keep_freed_memory()  # query bodies and payloads are megabytes too, also for encoders without torch
     wants_demo = settings.demo and is_first_start(settings)
 
     @asynccontextmanager
