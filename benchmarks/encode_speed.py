@@ -4,7 +4,8 @@ Scans: the four real KITTI 00 fixtures (HDL-64E, about 120k points each), each a
 so a batch of 16 holds 16 different clouds. ScanContext is the baseline; each learned encoder's time is also
 printed as a ratio to it. For an encoder that re-ranks, also the milliseconds to re-rank 10 candidates.
 Learned encoders use their bundled weights when installed, else random weights (the speed is the same).
-Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5]`.
+Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5]`; with
+`LIDARPLACE_KEEP_FREED_MEMORY=0` in the environment, with glibc's own malloc thresholds (`lidarplace.models.allocator`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.encoder import EncoderError, get_encoder
 from lidarplace.models.learned import LearnedEncoder
 from lidarplace.scans.io import read_scan
@@ -60,7 +62,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     clouds = scans()
     print(f"torch threads {args.threads}; {len(clouds)} scans of {np.mean([len(c) for c in clouds]):.0f} points "
-          f"on average; best of {args.repeats} runs")
+          f"on average; best of {args.repeats} runs; freed memory kept: {'yes' if keep_freed_memory() else 'no'}")
     print(f"{'encoder':<12}{'weights':<9}{'parameters':>11}{'batch 1 ms':>12}{'prepare ms':>12}"
           f"{'batch 16 ms/scan':>18}{'vs scancontext':>16}{'rerank 10 ms':>14}")
     baseline = None

@@ -7,7 +7,8 @@ page by page, zeroed by the kernel, every time. Raising both thresholds keeps th
 KITTI 00 scan 000094, bspr's `describe` took 63-81 ms against 91-117 ms, with 61k minor page faults in the
 whole run against 134k, the same peak memory (throwaway A/B script, one torch thread, machine shared with two
 trainings; idle figures: `benchmarks/encode_speed.py`). The cost is that a process's resident memory stays at
-its peak instead of shrinking after a burst.
+its peak instead of shrinking after a burst: `LIDARPLACE_KEEP_FREED_MEMORY=0` in the environment keeps glibc's
+defaults.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import os
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters, from glibc's malloc.h
 MMAP_THRESHOLD = 32 * 1024 * 1024  # glibc's ceiling for it on 64-bit systems
@@ -23,7 +25,10 @@ TRIM_THRESHOLD = 1024 * 1024 * 1024
 
 @functools.cache
 def keep_freed_memory() -> bool:
-    """Raise glibc's mmap and trim thresholds for this process (once); False where the C library is not glibc."""
+    """Raise glibc's mmap and trim thresholds for this process (once); False where the C library is not glibc or
+    the environment says LIDARPLACE_KEEP_FREED_MEMORY=0."""
+    if os.environ.get("LIDARPLACE_KEEP_FREED_MEMORY") == "0":
+        return False
     name = ctypes.util.find_library("c")
     try:
         mallopt = ctypes.CDLL(name).mallopt
