@@ -45,10 +45,10 @@ def aligned_similarity(query: torch.Tensor, candidates: torch.Tensor,
     length = sectors if periodic else 2 * sectors
     spectrum = torch.fft.rfft(candidates, n=length, dim=-1) * torch.conj(torch.fft.rfft(query, n=length, dim=-1))
     correlation = torch.fft.irfft(spectrum.sum((-3, -2)), n=length, dim=-1)  # (..., length)
-    shifts = torch.arange(length)
+    shifts = torch.arange(length, device=correlation.device)
     if not periodic:
         reach = sectors // 2
-        shifts = torch.cat([torch.arange(reach + 1), torch.arange(-reach, 0)])
+        shifts = torch.cat([shifts[:reach + 1], shifts[:reach] - reach])
         correlation = torch.cat([correlation[..., :reach + 1], correlation[..., length - reach:]], dim=-1)
     norms = query.flatten(-3).norm(dim=-1) * candidates.flatten(-3).norm(dim=-1)
     best, index = correlation.max(-1)
