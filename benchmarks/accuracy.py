@@ -64,7 +64,7 @@ PLACES = get_protocol("pnv")
 BREAK = 3600.0
 SHOWN_KINDS = ("same", "opposite", "lateral")
 DISTANCE_BANDS = (4.0, 10.0)  # metres: bands 0-4, 4-10 and 10-25 (pnv's positive radius)
-LOCATE_K = 5  # the service's and `lidarplace locate`'s default top_n
+LOCATE_K, LOCATE_VERIFY_TOP = 5, 3  # `lidarplace locate`'s default top_n and verify_top (the service's top_n)
 
 
 class Ranker:
@@ -136,7 +136,7 @@ class Frames:
 
 
 def pose_ranked_search(search, encoder, query_vectors, db_vectors, query_payloads, db_payloads,
-                       query_frames: Frames, db_frames: Frames, verify_top: int = 3):
+                       query_frames: Frames, db_frames: Frames, verify_top: int = LOCATE_VERIFY_TOP):
     """What `locate` answers: `search`'s LOCATE_K best, the first `verify_top` registered and, where one verifies,
     the LOCATE_K nearest its pose of those and of the POSE_NEIGHBOURS best by cosine within POSE_NEIGHBOURHOOD
     (the rows a database search within that radius returns). Distances: the retrieved ones, ascending."""
@@ -291,7 +291,8 @@ def main() -> None:
     parser.add_argument("--hku", action="store_true", help="also score the real hku_1 run")
     parser.add_argument("--pose-ranked", action="store_true",
                         help="also each encoder ranking nearest the verified pose first, as a service query does")
-    parser.add_argument("--verify-top", type=int, default=3, help="with --pose-ranked: places registered a query")
+    parser.add_argument("--verify-top", type=int, default=LOCATE_VERIFY_TOP,
+                        help="with --pose-ranked: places registered a query")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's); 1 when other jobs "
                         "share the cores, where two OpenMP threads each slow everything down")
     args = parser.parse_args()

@@ -57,7 +57,7 @@ def score(spec: str, checkpoint: Path | None, sequence, protocol, frames: Frames
     encoder = get_encoder(spec, **({"checkpoint": str(checkpoint)} if checkpoint else {}), **options)
     vectors, payloads = encode_sequence(encoder, sequence, keep_payloads=encoder.reranks, progress=False)
     weights = str(checkpoint) if checkpoint else ("bundled" if isinstance(encoder, LearnedEncoder) else "-")
-    fov = encoder.config.get("fov_deg", encoder.config.get("preprocess", {}).get("fov_deg", 360.0))
+    fov = getattr(encoder, "fov_deg", 360.0)  # ScanContext's and bspr's field of view
     weights += f", {fov:g} deg" if fov < 360 else ""
     rows = []
     for rerank, by_pose in product((False, True) if encoder.reranks else (False,), (False, True)):

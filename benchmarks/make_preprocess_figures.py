@@ -11,6 +11,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from lidarplace.models.bspr import BSPR_PREPROCESS
 from lidarplace.scans.io import read_scan
 from lidarplace.scans.preprocess import ground_mask
 from lidarplace.scans.projections import bev_density, bev_max_height, polar_image, range_image
@@ -91,33 +92,35 @@ def ground_figure(scans: list[tuple[str, np.ndarray, float]], path: Path):
     plt.close(figure)
 
 
-def polar_figure(points: np.ndarray, height_offset: float, path: Path):
+def polar_figure(panels: list[tuple[str, np.ndarray]], ring_label: str, path: Path):
+    """Two polar images side by side, each (title, image)."""
     figure, axes = plt.subplots(1, 2, figsize=(14, 3.6))
-    for axis, reduction in zip(axes, ("max-height", "density"), strict=True):
-        image = polar_image(points, reduction=reduction, height_offset=height_offset)
-        _show(axis, image, f"KITTI polar {reduction}: 20 rings (rows, 0-80 m) x 60 sectors (-pi..pi)",
-              cmap="viridis", aspect="auto")
+    for axis, (title, image) in zip(axes, panels, strict=True):
+        _show(axis, image, title, cmap="viridis", aspect="auto")
         axis.set_xlabel("sector")
-        axis.set_ylabel("ring")
+        axis.set_ylabel(ring_label)
     figure.tight_layout()
     figure.savefig(path, dpi=90)
     plt.close(figure)
 
 
-def livox_polar_figure(points: np.ndarray, fov_deg: float, path: Path):
-    """bspr's polar density image of a Livox scan on a 360-degree grid and on one across the sensor's view."""
-    figure, axes = plt.subplots(1, 2, figsize=(14, 3.6))
-    for axis, fov in zip(axes, (360.0, fov_deg), strict=True):
-        image = np.log1p(polar_image(points, rings=32, sectors=96, reduction="density", fov_deg=fov))
+def kitti_polar_panels(points: np.ndarray, height_offset: float) -> list[tuple[str, np.ndarray]]:
+    return [(f"KITTI polar {reduction}: 20 rings (rows, 0-80 m) x 60 sectors (-pi..pi)",
+             polar_image(points, reduction=reduction, height_offset=height_offset))
+            for reduction in ("max-height", "density")]
+
+
+def livox_polar_panels(points: np.ndarray, fov_deg: float) -> list[tuple[str, np.ndarray]]:
+    """bspr's polar density grid over a Livox scan, all around and across the sensor's view."""
+    rings, sectors = BSPR_PREPROCESS["rings"], BSPR_PREPROCESS["sectors"]
+    panels = []
+    for fov in (360.0, fov_deg):
+        image = np.log1p(polar_image(points, rings=rings, sectors=sectors, max_range=BSPR_PREPROCESS["polar_range"],
+                                     reduction="density", fov_deg=fov))
         span = "-180..180 deg" if fov == 360 else f"{-fov / 2:g}..{fov / 2:g} deg"
-        filled = np.count_nonzero(image.any(axis=0))
-        _show(axis, image, f"hku_1 keyframe {LIVOX_FRAME}, log(1 + count): 96 sectors over {span}, {filled} filled",
-              cmap="viridis", aspect="auto")
-        axis.set_xlabel("sector")
-        axis.set_ylabel("ring (2.5 m each)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=90)
-    plt.close(figure)
+        panels.append((f"hku_1 keyframe {LIVOX_FRAME}, log(1 + count): {sectors} sectors over {span}, "
+                       f"{np.count_nonzero(image.any(axis=0))} filled", image))
+    return panels
 
 
 def main():
@@ -148,9 +151,10 @@ def main():
          (f"hku_1 keyframe {LIVOX_FRAME}", keyframe, 15.0)],
         arguments.out / "preprocess_ground.png",
     )
-    polar_figure(kitti, hdl64.mounting_height, arguments.out / "preprocess_polar_kitti.png")
-    livox_polar_figure(keyframe, round(float(np.degrees(avia.horizontal_fov)), 3),
-                       arguments.out / "preprocess_polar_livox.png")
+    polar_figure(kitti_polar_panels(kitti, hdl64.mounting_height), "ring", arguments.out / "preprocess_polar_kitti.png")
+    ring_metres = BSPR_PREPROCESS["polar_range"] / BSPR_PREPROCESS["rings"]
+    polar_figure(livox_polar_panels(keyframe, avia.horizontal_fov_deg), f"ring ({ring_metres:g} m each)",
+                 arguments.out / "preprocess_polar_livox.png")
     for path in sorted(arguments.out.glob("preprocess_*.png")):
         print(path)
 

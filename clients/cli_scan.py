@@ -35,7 +35,7 @@ def _sensor_fit(scan: Scan, sensor: SensorProfile) -> dict:
         "description": sensor.description,
         "beams": sensor.beams,
         "vertical_fov_deg": [round(float(np.degrees(a)), 3) for a in sensor.vertical_fov],
-        "horizontal_fov_deg": round(float(np.degrees(sensor.horizontal_fov)), 3),
+        "horizontal_fov_deg": sensor.horizontal_fov_deg,
         "max_range_m": sensor.max_range,
         "mounting_height_m": sensor.mounting_height,
         "points_inside_profile": int(inside.sum()),

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 
-import numpy as np
 import typer
 
 from lidarplace.models.encoder import Encoder, EncoderError, get_encoder
@@ -32,7 +31,7 @@ def encoder_for_sensor(name: str, options: dict, sensor: str | None, warn: Calla
     no field of view (logpr) is built without it, and `warn` says so."""
     if sensor is None:
         return get_encoder(name, **options)
-    fov_deg = round(float(np.degrees(get_sensor(sensor).horizontal_fov)), 3)
+    fov_deg = get_sensor(sensor).horizontal_fov_deg
     if fov_deg >= 360 or "fov_deg" in options:
         return get_encoder(name, **options)
     try:

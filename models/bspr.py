@@ -43,7 +43,7 @@ from lidarplace.models.layers import (
 )
 from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
 from lidarplace.scans.preprocess import farthest_point_sample
-from lidarplace.scans.projections import polar_image
+from lidarplace.scans.projections import in_view, polar_image
 
 BSPR_PREPROCESS = {**PREPROCESS_DEFAULTS, "max_range": 80.0, "points": 1024, "neighbours": 12, "rings": 32,
                    "sectors": 96, "polar_range": 80.0, "height_offset": 2.0}
@@ -216,7 +216,7 @@ class BSPR(LearnedEncoder):
         """The points of a prepared cloud within the field of view (all of them at 360 degrees)."""
         if self.fov_deg == 360:
             return cloud
-        inside = np.abs(np.degrees(np.arctan2(cloud[:, 1], cloud[:, 0]))) <= self.fov_deg / 2
+        inside = in_view(cloud, self.fov_deg)
         if inside.sum() < self.preprocess["neighbours"]:
             raise EncoderError(f"the scan has {int(inside.sum())} prepared points within its {self.fov_deg} degree "
                                f"field of view ahead (+x); expected at least {self.preprocess['neighbours']}")

@@ -77,22 +77,27 @@ def bev_max_height(
     return _max_per_cell(cells, heights, size * size, empty).reshape(size, size)
 
 
+def in_view(points: np.ndarray, fov_deg: float) -> np.ndarray:
+    """Which points lie within `fov_deg` degrees of azimuth centred on +x (all of them at 360)."""
+    if not 0 < fov_deg <= 360:
+        raise ValueError(f"fov_deg must be in (0, 360] degrees of azimuth, got {fov_deg}")
+    xy = np.asarray(points)[:, :2].astype(np.float64)
+    return np.abs(np.arctan2(xy[:, 1], xy[:, 0])) <= np.radians(fov_deg) / 2
+
+
 def polar_cells(points: np.ndarray, rings: int, sectors: int, max_range: float,
                 fov_deg: float = 360.0) -> np.ndarray:
     """The polar cell (ring * sectors + sector) of each point, equal rings out to `max_range`; -1 at or beyond
     `max_range`. With 360 degrees the sectors go around from -pi; with less (a sensor that sees only ahead)
-    they span the `fov_deg` degrees centred on +x, and a point outside that view is -1 as well."""
-    if not 0 < fov_deg <= 360:
-        raise ValueError(f"fov_deg must be in (0, 360] degrees of azimuth, got {fov_deg}")
+    they span the `fov_deg` degrees centred on +x, and a point outside that view (`in_view`) is -1 as well."""
+    inside = in_view(points, fov_deg)
     xy = np.asarray(points)[:, :2].astype(np.float64)
     radius = np.hypot(xy[:, 0], xy[:, 1])
     ring = np.floor(radius / max_range * rings).astype(np.int64)
     azimuth = np.arctan2(xy[:, 1], xy[:, 0])
-    inside = radius < max_range
+    inside &= radius < max_range
     if fov_deg < 360:
-        fov = np.radians(fov_deg)
-        inside &= np.abs(azimuth) <= fov / 2
-        sector = np.clip(np.floor((azimuth / fov + 0.5) * sectors).astype(np.int64), 0, sectors - 1)
+        sector = np.clip(np.floor((azimuth / np.radians(fov_deg) + 0.5) * sectors).astype(np.int64), 0, sectors - 1)
     else:
         sector = np.floor((azimuth + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
     return np.where(inside, ring * sectors + sector, -1)

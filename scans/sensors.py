@@ -31,6 +31,11 @@ class SensorProfile:
         return len(self.beam_elevations)
 
     @property
+    def horizontal_fov_deg(self) -> float:
+        """The horizontal field of view in degrees, to the thousandth (360.0 for a spinning sensor)."""
+        return round(float(np.degrees(self.horizontal_fov)), 3)
+
+    @property
     def columns(self) -> int:
         """Firings per revolution (width of a full range image)."""
         return int(round(self.horizontal_fov / self.horizontal_resolution))

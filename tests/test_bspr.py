@@ -225,9 +225,10 @@ def test_shifts_across_a_field_of_view_do_not_wrap_around():
     _, circular = aligned_similarity(query, rolled[None])
     assert int(circular[0]) == 30
     far = torch.zeros_like(query)
-    far[..., 60:] = query[..., :36]  # 60 columns: beyond half the view, not tried
-    _, linear = aligned_similarity(query, far[None], periodic=False)
-    assert abs(int(linear[0])) <= 48
+    far[..., 60:] = query[..., :36]  # 60 columns: beyond half the view, not tried, so no shift aligns it
+    far_similarity, _ = aligned_similarity(query, far[None], periodic=False)
+    wrapped, _ = aligned_similarity(query, far[None])  # around the circle the 60-column shift is tried
+    assert float(far_similarity[0]) < float(wrapped[0]) - 0.05
 
 
 def test_a_field_of_view_changes_the_grid_the_convolutions_and_the_identity(bundled, kitti):
