@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from lidarplace.evaluation.retrieval import cosine_top_k
 from lidarplace.index.place_scans import DEFAULT_VOXEL, downsample
-from lidarplace.index.verify import Calibration, Registration, RegistrationConfig, register
+from lidarplace.index.verify import Calibration, QueryRegistration, Registration, RegistrationConfig
 from lidarplace.models.encoder import Encoder
 from lidarplace.scans.io import write_atomic
 from lidarplace.scans.sequence import Sequence
@@ -72,10 +72,9 @@ def find_loop_closures(sequence: Sequence, encoder: Encoder, calibration: Calibr
             reranked = encoder.rerank(descriptions[query].payload, np.stack([descriptions[r].payload for r in rows]))
             distances, yaws = reranked.distances, reranked.yaws
         order = np.argsort(distances, kind="stable")[:verify_top]
-        best = None
+        best, registrar = None, QueryRegistration(cloud(int(query)), config)
         for i in order:
-            registration = register(cloud(int(query)), cloud(int(rows[i])),
-                                    None if yaws is None else float(yaws[i]), config)
+            registration = registrar.onto(cloud(int(rows[i])), None if yaws is None else float(yaws[i]))
             confidence = calibration.confidence(registration, float(distances[i]), config)
             if confidence >= calibration.confidence_threshold and (best is None or confidence > best.confidence):
                 best = Closure(int(rows[i]), int(query), float(distances[i]), registration, confidence)

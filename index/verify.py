@@ -133,7 +133,8 @@ def _open3d_cloud(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
     return cloud
 
 
-def _open3d_icp(query: np.ndarray, place: np.ndarray, yaws: np.ndarray, config: RegistrationConfig) -> np.ndarray:
+def _open3d_icp(query: QueryRegistration, place: np.ndarray, yaws: np.ndarray, config: RegistrationConfig
+                ) -> np.ndarray:
     if config.method == "gicp":
         estimation = _registration.TransformationEstimationForGeneralizedICP()
         icp = _registration.registration_generalized_icp
@@ -143,7 +144,7 @@ def _open3d_icp(query: np.ndarray, place: np.ndarray, yaws: np.ndarray, config: 
     criteria = _registration.ICPConvergenceCriteria(max_iteration=config.iterations)
     starts = [yaw_matrix(yaw) for yaw in yaws]
     for voxel in config.voxel_sizes:
-        source, target = _open3d_cloud(query, voxel), _open3d_cloud(place, voxel)
+        source, target = query.cloud(voxel), _open3d_cloud(place, voxel)
         _check_sizes(voxel, len(source.points), len(target.points))
         results = [icp(source, target, config.distance_factor * voxel, start, estimation, criteria)
                    for start in starts]
@@ -160,11 +161,11 @@ def _small_gicp_cloud(points: np.ndarray, voxel: float, threads: int
     return cloud, tree
 
 
-def _small_gicp_icp(query: np.ndarray, place: np.ndarray, yaws: np.ndarray, config: RegistrationConfig
+def _small_gicp_icp(query: QueryRegistration, place: np.ndarray, yaws: np.ndarray, config: RegistrationConfig
                     ) -> np.ndarray:
     starts = [yaw_matrix(yaw) for yaw in yaws]
     for voxel in config.voxel_sizes:
-        source, _ = _small_gicp_cloud(query, voxel, config.threads)
+        source = query.cloud(voxel)
         target, target_tree = _small_gicp_cloud(place, voxel, config.threads)
         _check_sizes(voxel, source.size(), target.size())
         results = [small_gicp.align(target, source, target_tree, start, "GICP",
@@ -211,21 +212,43 @@ def registration_quality(query: np.ndarray, place: np.ndarray, place_T_query: np
     return float(inliers.mean()), float(np.sqrt(squared[inliers].mean())), information, float(peak)
 
 
+class QueryRegistration:
+    """One query cloud registered onto places: its sampled clouds (and their covariances) at each voxel size are
+    built on the first place and reused for the others."""
+
+    def __init__(self, query: np.ndarray, config: RegistrationConfig = RegistrationConfig()):
+        self.points = np.asarray(as_cloud(query, "query cloud")[:, :3], np.float64)
+        self.config = config
+        self._clouds = {}
+
+    def cloud(self, voxel: float):
+        """The query sampled at `voxel`, as the configured method's ICP takes it."""
+        if voxel not in self._clouds:
+            self._clouds[voxel] = (_small_gicp_cloud(self.points, voxel, self.config.threads)[0]
+                                   if self.config.method == "small-gicp" else _open3d_cloud(self.points, voxel))
+        return self._clouds[voxel]
+
+    def onto(self, place: np.ndarray, initial_yaw: float | None = None) -> Registration:
+        """Register onto the place cloud (both sensor frames): place_T_query and its quality."""
+        place = np.asarray(as_cloud(place, "place cloud")[:, :3], np.float64)
+        config = self.config
+        start = time.perf_counter()
+        if initial_yaw is None:
+            initial_yaw = scancontext_yaw(self.points, place)
+        yaws = initial_yaw + 2.0 * np.pi * np.arange(config.yaw_hypotheses) / config.yaw_hypotheses
+        icp = _small_gicp_icp if config.method == "small-gicp" else _open3d_icp
+        transform = icp(self, place, yaws, config)
+        fitness, rmse, information, peak = registration_quality(self.points, place, transform,
+                                                                config.fitness_distance, config.threads)
+        return Registration(place_T_query=transform, fitness=fitness, inlier_rmse=rmse,
+                            initial_yaw=float(initial_yaw), information=information, peak=peak,
+                            seconds=time.perf_counter() - start)
+
+
 def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = None,
              config: RegistrationConfig = RegistrationConfig()) -> Registration:
     """Register the query cloud onto the place cloud (both sensor frames): place_T_query and its quality."""
-    query = np.asarray(as_cloud(query, "query cloud")[:, :3], np.float64)
-    place = np.asarray(as_cloud(place, "place cloud")[:, :3], np.float64)
-    start = time.perf_counter()
-    if initial_yaw is None:
-        initial_yaw = scancontext_yaw(query, place)
-    yaws = initial_yaw + 2.0 * np.pi * np.arange(config.yaw_hypotheses) / config.yaw_hypotheses
-    icp = _small_gicp_icp if config.method == "small-gicp" else _open3d_icp
-    transform = icp(query, place, yaws, config)
-    fitness, rmse, information, peak = registration_quality(query, place, transform, config.fitness_distance,
-                                                            config.threads)
-    return Registration(place_T_query=transform, fitness=fitness, inlier_rmse=rmse, initial_yaw=float(initial_yaw),
-                        information=information, peak=peak, seconds=time.perf_counter() - start)
+    return QueryRegistration(query, config).onto(place, initial_yaw)
 
 
 @dataclass(frozen=True)
@@ -302,11 +325,11 @@ def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibrati
     `prior_yaws` (one per match, e.g. from an APR pose) is used where the match carries no yaw."""
     if prior_yaws is not None and len(prior_yaws) != len(matches):
         raise VerificationError(f"{len(prior_yaws)} prior yaws for {len(matches)} matches; expected one each")
-    query = downsample(as_cloud(query, "query cloud"), scans.voxel_size or DEFAULT_VOXEL)
+    query = QueryRegistration(downsample(as_cloud(query, "query cloud"), scans.voxel_size or DEFAULT_VOXEL), config)
     candidates = []
     for i, match in enumerate(matches):
         yaw = match.yaw if match.yaw is not None else (prior_yaws[i] if prior_yaws is not None else None)
-        registration = register(query, scans.load(match.place), yaw, config)
+        registration = query.onto(scans.load(match.place), yaw)
         confidence = calibration.confidence(registration, match.distance, config)
         candidates.append(Candidate(match, registration, confidence, confidence >= calibration.confidence_threshold))
     return Verification(candidates, calibration.calibrated)

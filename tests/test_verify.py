@@ -9,6 +9,7 @@ from lidarplace.index.errors import DatabaseError
 from lidarplace.index.place_scans import PlaceScans, downsample
 from lidarplace.index.verify import (
     Calibration,
+    QueryRegistration,
     RegistrationConfig,
     VerificationError,
     register,
@@ -38,6 +39,20 @@ def test_kitti08_revisit_recovers_149_degrees_and_2_3_m(kitti_pair):
     # the reverse registration is the inverse transform
     back = register(place, query)
     assert np.allclose(back.place_T_query @ registration.place_T_query, np.eye(4), atol=0.1)
+
+
+@pytest.mark.parametrize("method", ["small-gicp", "point-to-plane"])
+def test_a_query_registered_onto_several_places_gives_what_each_registration_alone_gives(kitti_pair, method):
+    query, place = kitti_pair
+    config = RegistrationConfig(method=method, voxel_sizes=(2.0, 1.0))
+    other = transform_points(place, yaw_matrix(0.3))
+    registrar = QueryRegistration(query, config)
+    for target in (place, other, place):
+        reused, alone = registrar.onto(target), register(query, target, config=config)
+        # open3d's parallel sums differ between two runs in the last bit
+        assert np.allclose(reused.place_T_query, alone.place_T_query, rtol=0, atol=1e-9)
+        assert reused.fitness == pytest.approx(alone.fitness, abs=1e-9)
+        assert reused.peak == pytest.approx(alone.peak, abs=1e-9)
 
 
 def test_scancontext_yaw_sign_matches_the_registration(kitti_pair):
