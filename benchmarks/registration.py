@@ -8,10 +8,11 @@ re-ranking gives it:
 - kitti00: KITTI 00 frame 94 (121,618 points) onto frame 95, ground truth from poses_00.csv;
 - known: KITTI 08 frame 1500 moved by a known transform (40 deg, (1.5, -0.8, 0.1) m) onto itself, as a test does.
 Methods: small_gicp at its default voxels (2, 1 m) on each of `--threads` threads and at open3d's voxels (1, 0.5,
-0.25 m: "fine"), open3d generalised ICP and point-to-plane (the former default). Rounds alternate the methods so
-that other load on the machine falls on all of them; a method's figure is its best round's median. The ratio is
-against open3d point-to-plane in the same run. "starts" counts the registrations from ScanContext's yaw turned by
-OFFSETS that still end at the truth.
+0.25 m: "fine"), open3d generalised ICP and point-to-plane (the former default); "later" is the default onto a
+query's second and later candidates, whose sampled clouds `verify` builds once for all of them. Rounds alternate
+the methods so that other load on the machine falls on all of them; a method's figure is its best round's median.
+The ratio is against open3d point-to-plane in the same run. "starts" counts the registrations from ScanContext's
+yaw turned by OFFSETS that still end at the truth.
 
     .venv/bin/python benchmarks/registration.py [--rounds 3] [--repeats 5] [--threads 1 2]
 """
@@ -26,7 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from lidarplace.index.place_scans import downsample
-from lidarplace.index.verify import VOXEL_SIZES, RegistrationConfig, register, scancontext_yaw, yaw_matrix
+from lidarplace.index.verify import (
+    VOXEL_SIZES,
+    QueryRegistration,
+    Registration,
+    RegistrationConfig,
+    register,
+    scancontext_yaw,
+    yaw_matrix,
+)
 from lidarplace.scans.io import read_scan
 from lidarplace.scans.poses import camera_to_lidar_poses, from_rows, pose_errors, read_kitti_poses
 from lidarplace.scans.preprocess import transform_points
@@ -38,6 +47,7 @@ KITTI_00_TR = from_rows(np.array([[
     -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
     9.999738645903e-01, 4.859485810390e-04, 8.142003271230e-03, -2.921968648686e-01]]))[0]
 BASELINE = "point-to-plane"
+LATER = "small-gicp later"
 OFFSETS = (-30, -20, -10, 10, 20, 30)  # degrees
 
 
@@ -72,6 +82,14 @@ def recovered(query: np.ndarray, place: np.ndarray, yaw: float, config: Registra
     return sum(rotation < 1.0 and translation < 0.3 for rotation, translation in (errors(T, truth) for T in ends))
 
 
+def timed(query: np.ndarray, place: np.ndarray, yaw: float, config: RegistrationConfig, later: bool) -> Registration:
+    """One registration; with `later`, of a query whose sampled clouds an earlier candidate built."""
+    registrar = QueryRegistration(query, config)
+    if later:
+        registrar.onto(place, yaw)
+    return registrar.onto(place, yaw)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=3)
@@ -79,7 +97,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="small_gicp's threads, each a row")
     args = parser.parse_args()
     configs = {f"small-gicp x{threads}": RegistrationConfig(threads=threads) for threads in args.threads}
-    configs |= {"small-gicp fine": RegistrationConfig(voxel_sizes=VOXEL_SIZES[BASELINE]),
+    configs |= {LATER: RegistrationConfig(),
+                "small-gicp fine": RegistrationConfig(voxel_sizes=VOXEL_SIZES[BASELINE]),
                 "open3d gicp": RegistrationConfig(method="gicp"),
                 "open3d p-to-plane": RegistrationConfig(method=BASELINE)}
     print(f"threads: small_gicp as its row says (xN; fine: the default, {RegistrationConfig().threads}); open3d "
@@ -96,7 +115,7 @@ def main() -> None:
         last = {}
         for _ in range(args.rounds):
             for label, config in configs.items():
-                results = [register(query, place, yaw, config) for _ in range(args.repeats)]
+                results = [timed(query, place, yaw, config, label == LATER) for _ in range(args.repeats)]
                 rounds[label].append(1e3 * float(np.median([r.seconds for r in results])))
                 last[label] = results[-1]
         print(f"{name}: query {len(raw)} points -> {len(query)} in {downsampled_ms:.0f} ms (once per query), place "

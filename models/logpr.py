@@ -42,7 +42,7 @@ from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
 from lidarplace.scans.preprocess import farthest_point_sample
 
 LOGPR_DEFAULTS = {"dim": 256, "width": 64, "layers": 2, "heads": 4, "conv_voxel": 1.0, "voxel_width": 32,
-                  "sectors": 128, "camera": False,
+                  "sectors": 128, "whole_cloud": False, "camera": False,
                   "image_size": [128, 384], "image_width": 16}
 
 
@@ -90,7 +90,7 @@ def fourier_features(points: torch.Tensor) -> torch.Tensor:
 
 class LoGPRNet(nn.Module):
     def __init__(self, dim: int, width: int, layers: int, heads: int, conv_voxel: float, voxel_width: int,
-                 sectors: int, camera: bool, image_size: list[int], image_width: int):
+                 sectors: int, whole_cloud: bool, camera: bool, image_size: list[int], image_width: int):
         super().__init__()
         if int(sectors) != sectors or sectors < 0 or sectors % 2:
             raise EncoderError(f"sectors must be 0 (Cartesian voxels) or an even number of azimuth sectors (the "
@@ -128,15 +128,19 @@ class LoGPRNet(nn.Module):
         return torch.stack([azimuth, torch.linalg.vector_norm(points[..., :2], dim=-1) / self.conv_voxel,
                             points[..., 2] / self.conv_voxel], -1)
 
-    def lidar_tokens(self, points: torch.Tensor) -> torch.Tensor:
-        tokens = self.point_features(points) + voxel_point_features(
-            self.voxel_grid(points), self.voxel_embed, self.unet, self.sectors or None)
+    def lidar_tokens(self, points: torch.Tensor, cloud: torch.Tensor | None = None) -> torch.Tensor:
+        """The transformer's output per point; with the whole prepared `cloud`, the sparse U-Net runs over its
+        voxels and each point takes the feature of the voxel it lies in."""
+        voxel_points = points if cloud is None else torch.cat([cloud, points], 1)
+        voxel_feats = voxel_point_features(self.voxel_grid(voxel_points), self.voxel_embed, self.unet,
+                                           self.sectors or None)
+        tokens = self.point_features(points) + voxel_feats[:, -points.shape[1]:]
         for block in self.transformer:
             tokens = block(tokens)
         return tokens
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
-        tokens = self.lidar_tokens(batch["points"])
+        tokens = self.lidar_tokens(batch["points"], batch.get("cloud"))
         pooled = self.pooled_norm(self.gem(F.relu(tokens)))
         lidar = F.normalize(self.lidar_head(pooled), dim=1)
         if "image" not in batch:
@@ -162,7 +166,11 @@ class LoGPR(LearnedEncoder):
         return LoGPRNet(**network)
 
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
-        return {"points": farthest_point_sample(cloud, self.preprocess["points"], seed)}
+        inputs = {"points": farthest_point_sample(cloud, self.preprocess["points"], seed)}
+        if self.config["network"]["whole_cloud"]:
+            # repeated up to a fixed size so that scans batch (a repeated point counts twice in its voxel's mean)
+            inputs["cloud"] = np.resize(cloud, (self.preprocess["max_voxels"], 3))
+        return inputs
 
     def image_input(self, image: np.ndarray) -> np.ndarray:
         """(3, H, W) float32 in [0, 1] at the configured size, from an (H, W, 3) uint8 or float RGB image."""
