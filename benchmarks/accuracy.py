@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lidarplace.clients.options import encoder_options
+from lidarplace.clients.options import encoder_spec
 from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.retrieval import cosine_top_k
@@ -72,11 +72,9 @@ class Ranker:
     pose. Encodings are kept, so a pose-ranked twin (`pose_ranked()`) costs only its registrations."""
 
     def __init__(self, spec: str):
-        head, *options = spec.split(",")
-        name, _, checkpoint = head.partition("=")
+        name, options = encoder_spec(spec)
         self.spec = spec
-        self.encoder = get_encoder("scancontext" if name == "ringkey" else name, **encoder_options(options),
-                                   **({"checkpoint": checkpoint} if checkpoint else {}))
+        self.encoder = get_encoder("scancontext" if name == "ringkey" else name, **options)
         self.reranks = self.encoder.reranks and name != "ringkey"
         self.verify_top = None  # places registered a query where it ranks by the verified pose
         self._encoded = {}

@@ -1,10 +1,11 @@
 """Milliseconds per scan (preprocessing and forward pass) of each encoder on CPU, at batch 1 and 16.
 
 Scans: the four real KITTI 00 fixtures (HDL-64E, about 120k points each), each also rotated by three yaws,
-so a batch of 16 holds 16 different clouds. ScanContext is the baseline; each learned encoder's time is also
+so a batch of 16 holds 16 different clouds. The first encoder (ScanContext) is the baseline; each one's time is also
 printed as a ratio to it. For an encoder that re-ranks, also the milliseconds to re-rank 10 candidates.
-Learned encoders use their bundled weights when installed, else random weights (the speed is the same).
-Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5]`; with
+Learned encoders use their bundled weights when installed, else random weights (the speed is the same); an
+encoder is NAME or NAME=CHECKPOINT_FOLDER, either followed by encoder options (`bspr,fov_deg=70.4`).
+Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5] [--encoders SPEC...]`; with
 `LIDARPLACE_KEEP_FREED_MEMORY=0` in the environment, with glibc's own malloc thresholds (`lidarplace.models.allocator`).
 """
 
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lidarplace.clients.options import encoder_spec
 from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.encoder import EncoderError, get_encoder
 from lidarplace.models.learned import LearnedEncoder
@@ -37,7 +39,10 @@ def scans() -> list[np.ndarray]:
     return clouds
 
 
-def encoder_named(name: str):
+def encoder_named(spec: str):
+    name, options = encoder_spec(spec)
+    if options:
+        return get_encoder(name, **options), "given"
     try:
         return get_encoder(name), "bundled"
     except EncoderError:
@@ -58,15 +63,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--encoders", nargs="+", default=["scancontext", "bspr", "logpr"],
+                        help="the first is the baseline of the ratios")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     clouds = scans()
     print(f"torch threads {args.threads}; {len(clouds)} scans of {np.mean([len(c) for c in clouds]):.0f} points "
           f"on average; best of {args.repeats} runs; freed memory kept: {'yes' if keep_freed_memory() else 'no'}")
-    print(f"{'encoder':<12}{'weights':<9}{'parameters':>11}{'batch 1 ms':>12}{'prepare ms':>12}"
-          f"{'batch 16 ms/scan':>18}{'vs scancontext':>16}{'rerank 10 ms':>14}")
+    width = max(12, *(len(spec) + 2 for spec in args.encoders))
+    print(f"{'encoder':<{width}}{'weights':<9}{'parameters':>11}{'batch 1 ms':>12}{'prepare ms':>12}"
+          f"{'batch 16 ms/scan':>18}{'vs ' + args.encoders[0]:>16}{'rerank 10 ms':>14}")
     baseline = None
-    for name in ("scancontext", "bspr", "logpr"):
+    for name in args.encoders:
         encoder, weights = encoder_named(name)
         single = best_ms(lambda encoder=encoder: encoder.describe_batch(clouds[:1]), args.repeats)
         batch = best_ms(lambda encoder=encoder: encoder.describe_batch(clouds), args.repeats) / len(clouds)
@@ -80,7 +88,7 @@ def main() -> None:
             payloads = np.stack([d.payload for d in encoder.describe_batch(clouds[:11])])
             rerank = best_ms(lambda encoder=encoder, p=payloads: encoder.rerank(p[0], p[1:]), args.repeats)
         baseline = single if baseline is None else baseline
-        print(f"{name:<12}{weights:<9}{parameters:>11,}{single:>12.1f}{prepare:>12.1f}{batch:>18.1f}"
+        print(f"{name:<{width}}{weights:<9}{parameters:>11,}{single:>12.1f}{prepare:>12.1f}{batch:>18.1f}"
               f"{single / baseline:>15.1f}x{rerank:>14.2f}")
 
 

@@ -25,6 +25,13 @@ def encoder_options(pairs: list[str]) -> dict:
     return options
 
 
+def encoder_spec(spec: str) -> tuple[str, dict]:
+    """'NAME[=CHECKPOINT_FOLDER][,KEY=VALUE...]' (a benchmark's encoder) -> the name and its options."""
+    head, *pairs = spec.split(",")
+    name, _, checkpoint = head.partition("=")
+    return name, encoder_options(pairs) | ({"checkpoint": checkpoint} if checkpoint else {})
+
+
 def encoder_for_sensor(name: str, options: dict, sensor: str | None, warn: Callable[[str], None]) -> Encoder:
     """The encoder `name` with `options`; for a `sensor` profile that sees less than 360 degrees around (a
     Livox Avia: 70.4), with that field of view as `fov_deg` unless the options set one. An encoder that takes

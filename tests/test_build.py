@@ -10,11 +10,11 @@ import pytest
 from typer.testing import CliRunner
 
 from lidarplace.clients.cli import app
-from lidarplace.clients.options import encoder_for_sensor
+from lidarplace.clients.options import encoder_for_sensor, encoder_spec
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.build import build_database
 from lidarplace.models.checkpoint import save_checkpoint
-from lidarplace.models.encoder import get_encoder
+from lidarplace.models.encoder import EncoderError, get_encoder
 from lidarplace.scans.sequence import write_sequence
 
 runner = CliRunner()
@@ -172,3 +172,11 @@ def test_an_encoder_without_a_field_of_view_is_built_without_one_and_says_so():
     assert warnings == ["encoder 'logpr' takes no field of view: it encodes the livox-avia scans (70.4 degrees "
                         "ahead) as if they came from all around"]
     assert encoder_for_sensor("bspr", {}, "livox-avia", warnings.append).preprocess["fov_deg"] == 70.4
+
+
+def test_a_benchmark_encoder_spec_names_the_encoder_its_checkpoint_and_options():
+    assert encoder_spec("bspr") == ("bspr", {})
+    assert encoder_spec("bspr=var/runs/x,fov_deg=70.4,name=a") == (
+        "bspr", {"checkpoint": "var/runs/x", "fov_deg": 70.4, "name": "a"})
+    with pytest.raises(EncoderError, match="expected KEY=VALUE"):
+        encoder_spec("scancontext,70.4")
