@@ -1,9 +1,14 @@
 """`logpr`: a LiDAR(-camera) descriptor after LoG-PR.
 
 - LiDAR: `points` drawn from the prepared cloud by farthest-point sampling; PointNet point features and
-  sparse-voxel features (a MinkLoc3D-like sparse U-Net over the points' voxels, handed back to the points)
-  of equal width, added; a self-attention transformer over the points; GeM pooling; batch norm; a linear
-  projection to `dim`.
+  sparse-voxel features (a MinkLoc3D-like sparse U-Net over the voxels of the whole prepared cloud, handed
+  to the points in them) of equal width, added; a self-attention transformer over the points; GeM pooling;
+  batch norm; a linear projection to `dim`.
+  - The whole prepared cloud in the U-Net (version 5, `whole_cloud`): up to `max_voxels` (8192) prepared
+    points instead of the `points` (1024) sampled ones, so the convolutions see whole surfaces. With the
+    loss radii of bspr and its 24 training worlds it raised the held-out means of kitti-logg3d recall@1
+    from 64.6% to 73.0% (docs/experiments/2026-12-24-logpr-whole-cloud.md); `whole_cloud=False` gives
+    version 4's U-Net over the sampled points.
   - Invariant to yaw (version 4, `sectors`): the voxels are cylindrical, `sectors` azimuth sectors by 1 m of
     range by 1 m of height, and the sparse convolutions wrap around the azimuth; the PointNet sees range and
     height, not x and y. A yaw of an even number of sectors leaves the descriptor unchanged (other yaws
@@ -42,7 +47,7 @@ from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
 from lidarplace.scans.preprocess import farthest_point_sample
 
 LOGPR_DEFAULTS = {"dim": 256, "width": 64, "layers": 2, "heads": 4, "conv_voxel": 1.0, "voxel_width": 32,
-                  "sectors": 128, "whole_cloud": False, "camera": False,
+                  "sectors": 128, "whole_cloud": True, "camera": False,
                   "image_size": [128, 384], "image_width": 16}
 
 
@@ -158,7 +163,7 @@ class LoGPRNet(nn.Module):
 
 class LoGPR(LearnedEncoder):
     name = "logpr"
-    version = "4"
+    version = "5"
     network_defaults = LOGPR_DEFAULTS
     preprocess_defaults = {**PREPROCESS_DEFAULTS, "points": 1024}
 

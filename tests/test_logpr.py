@@ -61,14 +61,33 @@ def test_weights_of_another_version_are_refused(tmp_path):
     state = {key: value for key, value in encoder.network.state_dict().items() if not key.startswith("pooled_norm")}
     save_checkpoint(tmp_path / "v1", "logpr", {"preprocess": encoder.preprocess,
                                                "network": encoder.config["network"]}, state)
-    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 4 \(Missing key.*pooled_norm"):
+    with pytest.raises(EncoderError, match=r"do not fit the network of logpr version 5 \(Missing key.*pooled_norm"):
         get_encoder("logpr", checkpoint=tmp_path / "v1")
-    # version 3 had no `sectors`
-    network = {key: value for key, value in encoder.config["network"].items() if key != "sectors"}
-    save_checkpoint(tmp_path / "v3", "logpr", {"preprocess": encoder.preprocess, "network": network},
+    # version 4 had no `whole_cloud`
+    network = {key: value for key, value in encoder.config["network"].items() if key != "whole_cloud"}
+    save_checkpoint(tmp_path / "v4", "logpr", {"preprocess": encoder.preprocess, "network": network},
                     encoder.network.state_dict())
-    with pytest.raises(EncoderError, match=r"v3: its network config does not fit logpr version 4 \(it lacks sectors\)"):
-        get_encoder("logpr", checkpoint=tmp_path / "v3")
+    with pytest.raises(EncoderError,
+                       match=r"v4: its network config does not fit logpr version 5 \(it lacks whole_cloud\)"):
+        get_encoder("logpr", checkpoint=tmp_path / "v4")
+
+
+def test_the_sparse_unet_sees_the_whole_prepared_cloud(scans):
+    """Version 5: the voxel features come from every prepared point, not only the sampled ones (which are
+    among them); `whole_cloud=False` is version 4's U-Net over the sampled points."""
+    torch.manual_seed(0)
+    encoder = get_encoder("logpr", weights="random", **TINY)
+    prepared = encoder.prepare(scans[0])
+    sample = encoder.network_inputs(prepared, 0)
+    assert sample["points"].shape == (256, 3) and sample["cloud"].shape == (2048, 3)
+
+    def descriptor(sample):
+        with torch.inference_mode():
+            return encoder.network({key: torch.from_numpy(value)[None] for key, value in sample.items()})["descriptor"]
+
+    assert not torch.allclose(descriptor(sample), descriptor({"points": sample["points"]}), atol=1e-4)
+    v4 = get_encoder("logpr", weights="random", **{**TINY, "whole_cloud": False})
+    assert set(v4.network_inputs(prepared, 0)) == {"points"}
 
 
 def test_point_features_see_range_as_well_as_direction():
@@ -88,14 +107,16 @@ def test_cylindrical_grid_makes_the_descriptor_yaw_invariant(scans, sectors):
     (sectors=0) it moves it more than another scan does."""
     torch.manual_seed(0)
     encoder = get_encoder("logpr", weights="random", sectors=sectors)
-    points = [encoder.network_inputs(encoder.prepare(scan), 0)["points"] for scan in scans]
+    inputs = [encoder.network_inputs(encoder.prepare(scan), 0) for scan in scans]
+    assert set(inputs[0]) == {"points", "cloud"} and inputs[0]["cloud"].shape == (8192, 3)
 
-    def descriptor(cloud):
+    def descriptor(sample, yaw=0.0):
         with torch.inference_mode():
-            return encoder.network({"points": torch.from_numpy(cloud)[None]})["descriptor"][0]
+            batch = {key: torch.from_numpy(rotate_yaw(value, yaw))[None] for key, value in sample.items()}
+            return encoder.network(batch)["descriptor"][0]
 
-    reference, other = (descriptor(p) for p in points)
-    moved = [1 - float(reference @ descriptor(rotate_yaw(points[0], 2 * np.pi * k / 128))) for k in (2, 38, 64)]
+    reference, other = (descriptor(sample) for sample in inputs)
+    moved = [1 - float(reference @ descriptor(inputs[0], 2 * np.pi * k / 128)) for k in (2, 38, 64)]
     to_other = 1 - float(reference @ other)
     if sectors:
         assert max(moved) < 0.0001 * to_other, (moved, to_other)
@@ -105,7 +126,8 @@ def test_cylindrical_grid_makes_the_descriptor_yaw_invariant(scans, sectors):
 
 def test_bundled_descriptor_does_not_hang_on_which_points_are_drawn(scans):
     """Farthest-point sampling: a 5 cm shift of a scan moves the bundled descriptor by under 0.3 of the
-    distance to another place (measured 0.15; the same weights with points drawn at random, 1.22)."""
+    distance to another place (measured 0.16 with version 5's weights, 0.15 with version 4's; version 4's
+    with points drawn at random, 1.22)."""
     encoder = get_encoder("logpr")
     reference, other = (encoder.encode(scan) for scan in scans)
     shifted = scans[0].copy()
