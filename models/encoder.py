@@ -78,6 +78,7 @@ class Encoder(ABC):
     def __init__(self, config: dict[str, Any], checkpoint: bytes | None = None):
         self.config = dict(config)
         self.checkpoint = checkpoint
+        self._hashed: tuple[str, str] | None = None  # (canonical config, its hash)
 
     @property
     @abstractmethod
@@ -86,15 +87,19 @@ class Encoder(ABC):
 
     @property
     def config_hash(self) -> str:
+        """SHA-256 of the canonical config and the checkpoint's bytes; kept while the config stays the same, since
+        every search checks it and hashing bspr's 4.3 MB of weights took 3 ms a query."""
         canonical = json.dumps(
             {"name": self.name, "version": self.version, "config": self.config},
             sort_keys=True,
             separators=(",", ":"),
         )
-        digest = hashlib.sha256(canonical.encode())
-        if self.checkpoint is not None:
-            digest.update(self.checkpoint)
-        return digest.hexdigest()
+        if self._hashed is None or self._hashed[0] != canonical:
+            digest = hashlib.sha256(canonical.encode())
+            if self.checkpoint is not None:
+                digest.update(self.checkpoint)
+            self._hashed = (canonical, digest.hexdigest())
+        return self._hashed[1]
 
     @property
     def identity(self) -> dict[str, Any]:
