@@ -7,7 +7,9 @@ generation g catches up by re-reading the rows and removals stamped after g.
 
 from __future__ import annotations
 
+import functools
 import io
+import math
 import sqlite3
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -16,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from lidarplace.index.errors import PlaceError
-from lidarplace.scans.io import load_npy
+from lidarplace.scans.io import NPY_LOCK, load_npy
 
 SCHEMA_VERSION = 1
 
@@ -141,8 +143,31 @@ def encode_array(array: np.ndarray | None) -> bytes | None:
     return buffer.getvalue()
 
 
+NPY_MAGIC = b"\x93NUMPY"
+
+
+@functools.lru_cache(maxsize=64)
+def _npy_layout(head: bytes) -> tuple[np.dtype, tuple[int, ...], str]:
+    """dtype, shape and order of the arrays whose .npy files start with `head` (magic, version 1 or 2, header)."""
+    stream = io.BytesIO(head)
+    with NPY_LOCK:
+        read_header = np.lib.format.read_array_header_1_0 if np.lib.format.read_magic(stream) == (1, 0) \
+            else np.lib.format.read_array_header_2_0
+        shape, fortran_order, dtype = read_header(stream)
+    return dtype, shape, "F" if fortran_order else "C"
+
+
 def decode_array(blob: bytes | None) -> np.ndarray | None:
-    return None if blob is None else load_npy(io.BytesIO(blob))
+    """The array `encode_array` stored. The .npy header is parsed once per distinct header (all of a database's
+    payloads share one): numpy's parser, ast.literal_eval, took 0.13 ms of each place fetched."""
+    if blob is None:
+        return None
+    if blob[:6] != NPY_MAGIC or blob[6] not in (1, 2):
+        return load_npy(io.BytesIO(blob))  # not what encode_array writes: numpy says what is wrong with it
+    length_bytes = 2 if blob[6] == 1 else 4
+    start = 8 + length_bytes + int.from_bytes(blob[8:8 + length_bytes], "little")
+    dtype, shape, order = _npy_layout(bytes(blob[:start]))
+    return np.frombuffer(blob, dtype, count=math.prod(shape), offset=start).reshape(shape, order=order).copy(order="K")
 
 
 def check_pose(pose: np.ndarray | None, what: str) -> np.ndarray | None:

@@ -1,3 +1,4 @@
+import io
 from dataclasses import replace
 
 import numpy as np
@@ -16,6 +17,7 @@ from lidarplace.index import (
     WriterBusyError,
 )
 from lidarplace.index import vectors as vector_index
+from lidarplace.index.store import decode_array, encode_array
 from lidarplace.models.encoder import Reranked, get_encoder
 from lidarplace.scans.io import read_scan
 
@@ -247,3 +249,16 @@ def test_ivf_index_updates_deletes_and_goes_back_to_exact(tmp_path, monkeypatch)
         assert [m.id for m in db.search(vectors[150], k=1)] == [ids[150]]
     with PlaceDatabase.open(tmp_path / "db") as reopened:  # from the snapshot written at close
         assert reopened.index_kind == "flat" and reopened.search(vectors[150], k=1)[0].id == ids[150]
+
+
+@pytest.mark.parametrize("array", [np.arange(4 * 16 * 96, dtype=np.float16).reshape(4, 16, 96),
+                                   np.asfortranarray(np.arange(15.0).reshape(3, 5)),
+                                   np.zeros((0, 3), np.float32), np.arange(5, dtype=">i4")])
+def test_a_stored_array_comes_back_as_it_was_stored(array):
+    """decode_array parses each distinct .npy header once; the array is what np.load would give."""
+    blob = encode_array(array)
+    decoded = decode_array(blob)
+    assert decoded.dtype == array.dtype and decoded.shape == array.shape and np.array_equal(decoded, array)
+    assert decoded.flags.writeable and decoded.flags.f_contiguous == np.load(io.BytesIO(blob)).flags.f_contiguous
+    with pytest.raises(ValueError):
+        decode_array(blob[:-1] if array.size else blob[:20])
