@@ -9,10 +9,12 @@ Starts uvicorn on 127.0.0.1 (a free port) with its default settings over a tempo
 - `demo`: the demo database as `make serve` builds it (place scans and pose model), queried as the README
   does (default verify_top: one registration, and the map-free pose).
 For each database and number of clients it prints p50, p95 and p99 latency, queries a second, the 5xx answers
-and connection errors, the in-process p50 of what the route runs (decode, encode on one thread, search; for
-`demo` that is left out) and HTTP over in-process; then, per database, the throughput at 16 clients over the
-best of 1-16 and p99 over p50 at 16. `--build` repeats every level while build jobs encode a 4000-point
-street sequence with bspr into another database (one after the other, in the service's job worker).
+and connection errors, the p50 of the route's own `timings_ms.total` (decode to search or pose: the rest of a
+query's latency is HTTP, the body's transfer and the answer's JSON), the in-process p50 of what the route runs
+(decode, encode on one thread, search; for `demo` that is left out) and HTTP over in-process; then, per
+database, the throughput at 16 clients over the best of 1-16 and p99 over p50 at 16. `--build` repeats every
+level while build jobs encode a 4000-point street sequence with bspr into another database (one after the
+other, in the service's job worker).
 
     .venv/bin/python benchmarks/service.py [--sizes 10000 100000] [--requests 64] [--build]
 
@@ -98,7 +100,7 @@ def in_process(path: Path, bodies: list[bytes], requests: int) -> float:
 
 
 def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: int, params: dict) -> dict:
-    latencies, server_errors, broken, lock = [], [0], [0], threading.Lock()
+    latencies, routes, server_errors, broken, lock = [], [], [0], [0], threading.Lock()
 
     def run(count: int, offset: int) -> None:
         with httpx.Client(base_url=url, timeout=120) as client:
@@ -117,11 +119,14 @@ def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: 
                     if response.status_code >= 500:
                         server_errors[0] += 1
                     else:
-                        assert response.status_code == 200 and len(response.json()["matches"]) == 5, response.text
+                        answer = response.json()
+                        assert response.status_code == 200 and len(answer["matches"]) == 5, response.text
                         latencies.append(elapsed)
+                        routes.append(answer["timings_ms"]["total"] / 1e3)
 
     run(2, 0)  # warm the server's handle and encoder
     latencies.clear()
+    routes.clear()
     threads = [threading.Thread(target=run, args=(max(1, requests // clients), n)) for n in range(clients)]
     started = time.perf_counter()
     for thread in threads:
@@ -130,7 +135,7 @@ def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: 
         thread.join()
     p50, p95, p99 = percentiles(latencies)
     return {"p50": p50, "p95": p95, "p99": p99, "throughput": len(latencies) / (time.perf_counter() - started),
-            "5xx": server_errors[0], "broken": broken[0]}
+            "5xx": server_errors[0], "broken": broken[0], "route": percentiles(routes)[0]}
 
 
 class Builds:
@@ -188,7 +193,8 @@ def main() -> None:
                  for name, bodies in databases.items()}
         with Server(data, demo="true", api_key_hashes=f'["{hash_key(KEY)}"]') as server:
             print(f"\n{'database':<20} {'points':>7} {'clients':>7} {'build':>5} {'p50 ms':>8} {'p95 ms':>8} "
-                  f"{'p99 ms':>8} {'q/s':>6} {'5xx':>4} {'conn':>4} {'in-proc p50':>11} {'HTTP/in-proc':>12}")
+                  f"{'p99 ms':>8} {'q/s':>6} {'5xx':>4} {'conn':>4} {'route p50':>9} {'in-proc p50':>11} "
+                  f"{'HTTP/in-proc':>12}")
             for name, bodies in {**databases, "demo": demo_scans}.items():
                 params = {"verify_top": 0} if name != "demo" else {}
                 for building in (False, True) if args.build else (False,):
@@ -201,7 +207,7 @@ def main() -> None:
                             print(f"{name:<20} {points.get(name, len(bodies[0]) // 16):>7} {clients:>7} "
                                   f"{'yes' if building else 'no':>5} {row['p50']:>8.1f} {row['p95']:>8.1f} "
                                   f"{row['p99']:>8.1f} {row['throughput']:>6.1f} {row['5xx']:>4} {row['broken']:>4} "
-                                  f"{reference or float('nan'):>11.1f} {ratio}")
+                                  f"{row['route']:>9.1f} {reference or float('nan'):>11.1f} {ratio}")
                     best = max(row["throughput"] for row in rows.values())
                     print(f"{'':<20} 16 clients: throughput {rows[16]['throughput'] / best:.2f} of the best, "
                           f"p99 {rows[16]['p99'] / rows[16]['p50']:.2f} x p50")
