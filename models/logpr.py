@@ -100,7 +100,7 @@ class LoGPRNet(nn.Module):
         if int(sectors) != sectors or sectors < 0 or sectors % 2:
             raise EncoderError(f"sectors must be 0 (Cartesian voxels) or an even number of azimuth sectors (the "
                                f"sparse U-Net halves them), got {sectors!r}")
-        self.conv_voxel, self.sectors = conv_voxel, int(sectors)
+        self.conv_voxel, self.sectors, self.whole_cloud = conv_voxel, int(sectors), whole_cloud
         self.pointnet = mlp((4 if sectors else 6) * len(WAVELENGTHS), width // 2, width)
         self.voxel_embed = mlp(3, voxel_width)
         self.unet = SparseUNet(voxel_width, voxel_width, width)
@@ -145,7 +145,7 @@ class LoGPRNet(nn.Module):
         return tokens
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
-        tokens = self.lidar_tokens(batch["points"], batch.get("cloud"))
+        tokens = self.lidar_tokens(batch["points"], batch["cloud"] if self.whole_cloud else None)
         pooled = self.pooled_norm(self.gem(F.relu(tokens)))
         lidar = F.normalize(self.lidar_head(pooled), dim=1)
         if "image" not in batch:

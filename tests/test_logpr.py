@@ -85,7 +85,8 @@ def test_the_sparse_unet_sees_the_whole_prepared_cloud(scans):
         with torch.inference_mode():
             return encoder.network({key: torch.from_numpy(value)[None] for key, value in sample.items()})["descriptor"]
 
-    assert not torch.allclose(descriptor(sample), descriptor({"points": sample["points"]}), atol=1e-4)
+    sampled_only = {"points": sample["points"], "cloud": sample["points"]}  # version 4's U-Net input
+    assert not torch.allclose(descriptor(sample), descriptor(sampled_only), atol=1e-4)
     v4 = get_encoder("logpr", weights="random", **{**TINY, "whole_cloud": False})
     assert set(v4.network_inputs(prepared, 0)) == {"points"}
 
