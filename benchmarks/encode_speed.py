@@ -1,8 +1,8 @@
 """Milliseconds per scan (preprocessing and forward pass) of each encoder on CPU, at batch 1 and 16.
 
 Scans: the four real KITTI 00 fixtures (HDL-64E, about 120k points each), each also rotated by three yaws,
-so a batch of 16 holds 16 different clouds. The first encoder (ScanContext) is the baseline; each one's time is also
-printed as a ratio to it. For an encoder that re-ranks, also the milliseconds to re-rank 10 candidates.
+so a batch of 16 holds 16 different clouds. The first encoder (ScanContext) is the baseline; each one's time is
+also printed as a ratio to it. For an encoder that re-ranks, also the milliseconds to re-rank 10 candidates.
 Learned encoders use their bundled weights when installed, else random weights (the speed is the same); an
 encoder is NAME or NAME=CHECKPOINT_FOLDER, either followed by encoder options (`bspr,fov_deg=70.4`).
 Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5] [--encoders SPEC...]`; with
@@ -40,13 +40,16 @@ def scans() -> list[np.ndarray]:
 
 
 def encoder_named(spec: str):
+    """The encoder of a spec and where its weights come from; a plain name without bundled weights gets random
+    ones."""
     name, options = encoder_spec(spec)
-    if options:
-        return get_encoder(name, **options), "given"
     try:
-        return get_encoder(name), "bundled"
+        encoder = get_encoder(name, **options)
     except EncoderError:
+        if options:
+            raise
         return get_encoder(name, weights="random"), "random"
+    return encoder, options.get("weights") or ("checkpoint" if "checkpoint" in options else "bundled")
 
 
 def best_ms(run, repeats: int) -> float:
@@ -71,7 +74,7 @@ def main() -> None:
     print(f"torch threads {args.threads}; {len(clouds)} scans of {np.mean([len(c) for c in clouds]):.0f} points "
           f"on average; best of {args.repeats} runs; freed memory kept: {'yes' if keep_freed_memory() else 'no'}")
     width = max(12, *(len(spec) + 2 for spec in args.encoders))
-    print(f"{'encoder':<{width}}{'weights':<9}{'parameters':>11}{'batch 1 ms':>12}{'prepare ms':>12}"
+    print(f"{'encoder':<{width}}{'weights':<11}{'parameters':>11}{'batch 1 ms':>12}{'prepare ms':>12}"
           f"{'batch 16 ms/scan':>18}{'vs ' + args.encoders[0]:>16}{'rerank 10 ms':>14}")
     baseline = None
     for name in args.encoders:
@@ -88,7 +91,7 @@ def main() -> None:
             payloads = np.stack([d.payload for d in encoder.describe_batch(clouds[:11])])
             rerank = best_ms(lambda encoder=encoder, p=payloads: encoder.rerank(p[0], p[1:]), args.repeats)
         baseline = single if baseline is None else baseline
-        print(f"{name:<{width}}{weights:<9}{parameters:>11,}{single:>12.1f}{prepare:>12.1f}{batch:>18.1f}"
+        print(f"{name:<{width}}{weights:<11}{parameters:>11,}{single:>12.1f}{prepare:>12.1f}{batch:>18.1f}"
               f"{single / baseline:>15.1f}x{rerank:>14.2f}")
 
 

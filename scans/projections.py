@@ -77,12 +77,16 @@ def bev_max_height(
     return _max_per_cell(cells, heights, size * size, empty).reshape(size, size)
 
 
-def in_view(points: np.ndarray, fov_deg: float) -> np.ndarray:
-    """Which points lie within `fov_deg` degrees of azimuth centred on +x (all of them at 360)."""
+def _within_view(azimuth: np.ndarray, fov_deg: float) -> np.ndarray:
     if not 0 < fov_deg <= 360:
         raise ValueError(f"fov_deg must be in (0, 360] degrees of azimuth, got {fov_deg}")
+    return np.abs(azimuth) <= np.radians(fov_deg) / 2
+
+
+def in_view(points: np.ndarray, fov_deg: float) -> np.ndarray:
+    """Which points lie within `fov_deg` degrees of azimuth centred on +x (all of them at 360)."""
     xy = np.asarray(points)[:, :2].astype(np.float64)
-    return np.abs(np.arctan2(xy[:, 1], xy[:, 0])) <= np.radians(fov_deg) / 2
+    return _within_view(np.arctan2(xy[:, 1], xy[:, 0]), fov_deg)
 
 
 def polar_cells(points: np.ndarray, rings: int, sectors: int, max_range: float,
@@ -90,12 +94,11 @@ def polar_cells(points: np.ndarray, rings: int, sectors: int, max_range: float,
     """The polar cell (ring * sectors + sector) of each point, equal rings out to `max_range`; -1 at or beyond
     `max_range`. With 360 degrees the sectors go around from -pi; with less (a sensor that sees only ahead)
     they span the `fov_deg` degrees centred on +x, and a point outside that view (`in_view`) is -1 as well."""
-    inside = in_view(points, fov_deg)
     xy = np.asarray(points)[:, :2].astype(np.float64)
     radius = np.hypot(xy[:, 0], xy[:, 1])
     ring = np.floor(radius / max_range * rings).astype(np.int64)
     azimuth = np.arctan2(xy[:, 1], xy[:, 0])
-    inside &= radius < max_range
+    inside = _within_view(azimuth, fov_deg) & (radius < max_range)
     if fov_deg < 360:
         sector = np.clip(np.floor((azimuth / np.radians(fov_deg) + 0.5) * sectors).astype(np.int64), 0, sectors - 1)
     else:
