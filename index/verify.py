@@ -251,6 +251,13 @@ def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = N
     return QueryRegistration(query, config).onto(place, initial_yaw)
 
 
+def uncalibrated_confidence(fitness: float, peak: float) -> float:
+    """The fitness, or the peak scaled to the fitness's threshold where it is larger (module notes)."""
+    if fitness < PEAK_MIN_FITNESS:
+        return fitness
+    return max(fitness, peak * UNCALIBRATED_FITNESS / UNCALIBRATED_PEAK)
+
+
 @dataclass(frozen=True)
 class Calibration:
     """How a registration becomes a confidence, and the thresholds that reach a target precision."""
@@ -266,9 +273,7 @@ class Calibration:
     def confidence(self, registration: Registration, descriptor_distance: float,
                    config: RegistrationConfig = RegistrationConfig()) -> float:
         if not self.calibrated:
-            if registration.fitness < PEAK_MIN_FITNESS:
-                return registration.fitness
-            return max(registration.fitness, registration.peak * UNCALIBRATED_FITNESS / UNCALIBRATED_PEAK)
+            return uncalibrated_confidence(registration.fitness, registration.peak)
         features = np.array([registration.fitness, registration.inlier_rmse / config.fitness_distance,
                              descriptor_distance])
         return float(1.0 / (1.0 + np.exp(-(features @ np.asarray(self.coefficients) + self.intercept))))
