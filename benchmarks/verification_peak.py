@@ -30,6 +30,7 @@ from lidarplace.index.database import RERANK_CANDIDATES
 from lidarplace.index.verify import (
     UNCALIBRATED_FITNESS,
     Calibration,
+    RegistrationConfig,
     register,
     registration_quality,
     uncalibrated_confidence,
@@ -49,7 +50,8 @@ def within_view(query: np.ndarray, place: np.ndarray, place_T_query: np.ndarray,
                 ) -> tuple[float, float]:
     """Fitness and peak on the query points that place_T_query puts inside the place's view."""
     moved = query @ place_T_query[:3, :3].T + place_T_query[:3, 3]
-    fitness, _, _, peak = registration_quality(query[in_view(moved, fov_deg)], place, place_T_query, 0.5)
+    fitness, _, _, peak = registration_quality(query[in_view(moved, fov_deg)], place, place_T_query,
+                                              RegistrationConfig().fitness_distance)
     return fitness, peak
 
 
