@@ -10,7 +10,9 @@ since. A search with a filter is one Milvus expression (`expression`), so top-k 
 k pass it.
 
 `uri`: a Milvus server (`http://HOST:19530`) or a local `milvus-lite` file (`*.db`, one machine; the
-tests use one). Inner product on L2-normalised descriptors, as the FAISS side.
+tests use one). Inner product on L2-normalised descriptors, as the FAISS side. The index (`index_type`): FLAT in
+a milvus-lite file, exact, where its AUTOINDEX missed 8-9% of the true top-10 among 100k and 1M bspr
+descriptors (docs/scale.md); AUTOINDEX, the server's own choice, on a server.
 """
 
 from __future__ import annotations
@@ -60,6 +62,10 @@ def expression(where: PlaceFilter | None) -> str:
     return " and ".join(f"({clause})" for clause in clauses)
 
 
+def index_type(uri: str) -> str:
+    return "FLAT" if uri.endswith(".db") else "AUTOINDEX"
+
+
 class MilvusVectors:
     """The collection of one database; `writable` for its one writer."""
 
@@ -95,7 +101,7 @@ class MilvusVectors:
             for name in ("timestamp", "x", "y"):
                 schema.add_field(name, DataType.DOUBLE, nullable=True)
             index = client.prepare_index_params()
-            index.add_index("vector", index_type="AUTOINDEX", metric_type="IP")
+            index.add_index("vector", index_type=index_type(uri), metric_type="IP")
             client.create_collection(collection, schema=schema, index_params=index)
             client.alter_collection_properties(collection, properties={GENERATION_PROPERTY: "0"})
         except (MilvusException, ConnectionError) as error:

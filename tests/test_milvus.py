@@ -59,6 +59,11 @@ def pair(tmp_path):
 def test_a_milvus_database_answers_as_the_faiss_one(pair):
     faiss_db, milvus_db, _ = pair
     assert milvus_db.index_kind == "milvus" and milvus_db.manifest["index"]["kind"] == "milvus"
+    from pymilvus import MilvusClient
+
+    index, client = milvus_db.manifest["index"], MilvusClient(milvus_db.manifest["index"]["uri"])
+    assert client.describe_index(index["collection"], "vector")["index_type"] == "FLAT"  # exact in milvus-lite
+    client.close()
     queries = np.stack([p.vector for p in places(5, seed=1)])
     for where in FILTERS:
         expected = answers(faiss_db, queries, k=8, where=where)
