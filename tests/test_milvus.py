@@ -75,6 +75,30 @@ def test_a_milvus_database_answers_as_the_faiss_one(pair):
     assert answers(milvus_db, queries, k=3, rerank=rerank) == answers(faiss_db, queries, k=3, rerank=rerank)
 
 
+def test_top_10_among_10k_places_is_the_exact_one(tmp_path):
+    """Exact top-10 (numpy) among 10k places: without a filter, with a session filter and with a position filter."""
+    rng = np.random.default_rng(3)
+    vectors = rng.normal(size=(10_000, DIM)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    xy = rng.uniform(0, 1000, size=(10_000, 2))
+    poses = np.repeat(np.eye(4)[None], len(xy), axis=0)
+    poses[:, :2, 3] = xy
+    stored = [Place(session=f"s{i % 3}", frame=i, vector=vectors[i], timestamp=float(i), pose=poses[i])
+              for i in range(len(vectors))]
+    queries = rng.normal(size=(4, DIM)).astype(np.float32)
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+    with PlaceDatabase.create(tmp_path / "big", ENCODER, milvus_uri=str(tmp_path / "big.db")) as database:
+        database.add(stored)
+        for where, allowed in ((None, np.ones(len(xy), bool)),
+                               (PlaceFilter(sessions=["s1"]), np.arange(len(xy)) % 3 == 1),
+                               (PlaceFilter(near=(500.0, 500.0), radius=200.0),
+                                np.linalg.norm(xy - 500.0, axis=1) <= 200.0)):
+            scores = np.where(allowed, queries @ vectors.T, -np.inf)
+            expected = np.argsort(-scores, axis=1)[:, :10]
+            found = [[m.place.frame for m in matches] for matches in database.search_batch(queries, k=10, where=where)]
+            assert found == expected.tolist(), where
+
+
 def test_deletes_updates_and_readers(pair):
     faiss_db, milvus_db, tmp_path = pair
     queries = np.stack([p.vector for p in places(4, seed=2)])
