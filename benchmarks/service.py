@@ -12,9 +12,11 @@ For each database and number of clients it prints p50, p95 and p99 latency, quer
 and connection errors, the p50 of the route's own `timings_ms.total` (decode to search or pose: the rest of a
 query's latency is HTTP, the body's transfer and the answer's JSON), the in-process p50 of what the route runs
 (decode, encode on one thread, search; for `demo` that is left out) and HTTP over in-process; then, per
-database, the throughput at 16 clients over the best of 1-16 and p99 over p50 at 16. `--build` repeats every
-level while build jobs encode a 4000-point street sequence with bspr into another database (one after the
-other, in the service's job worker).
+database, the throughput at 16 clients over the best of 1-16 and p99 over p50 at 16. The one-client row and the
+in-process figure come from three blocks of each, taken in turn, since the machine's speed drifts from one
+minute to the next by as much as the ratio is meant to show. `--build` repeats every level (the in-process
+blocks too) while build jobs encode a 4000-point street sequence with bspr into another database (one after
+the other, in the service's job worker).
 
     .venv/bin/python benchmarks/service.py [--sizes 10000 100000] [--requests 64] [--build]
 
@@ -57,6 +59,7 @@ KITTI_QUERY = DATA / "kitti00" / "000094.bin"
 BASES = sorted((DATA / "kitti00").glob("*.bin")) + sorted((DATA / "kitti08_pair").glob("*.bin"))
 BATCH = 5000
 KEY = "bench"
+ROUNDS = 3  # blocks of one client, each after an in-process block
 
 
 def fill_scancontext(path: Path, count: int, rng: np.random.Generator) -> None:
@@ -81,8 +84,9 @@ def percentiles(latencies: list[float]) -> tuple[float, float, float]:
     return float(p50), float(p95), float(p99)
 
 
-def in_process(path: Path, bodies: list[bytes], requests: int) -> float:
-    """p50 (ms) of the route's steps on this thread, with the service's thread settings."""
+def in_process(path: Path, bodies: list[bytes], requests: int) -> list[float]:
+    """Seconds of each of `requests` runs of the route's steps on this thread (warm), with the service's thread
+    settings."""
     settings = Settings()
     faiss.omp_set_num_threads(settings.search_threads)
     torch.set_num_threads(settings.encode_threads)
@@ -96,10 +100,12 @@ def in_process(path: Path, bodies: list[bytes], requests: int) -> float:
         database.search_descriptions(encoder, [description], k=5)
         latencies.append(time.perf_counter() - started)
     database.close()
-    return percentiles(latencies[3:])[0]  # warm
+    return latencies[3:]
 
 
 def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: int, params: dict) -> dict:
+    """Latencies and the route's own times (seconds) of `requests` queries from `clients` threads, the 5xx
+    answers, connection errors and the seconds the block took."""
     latencies, routes, server_errors, broken, lock = [], [], [0], [0], threading.Lock()
 
     def run(count: int, offset: int) -> None:
@@ -133,9 +139,29 @@ def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: 
         thread.start()
     for thread in threads:
         thread.join()
-    p50, p95, p99 = percentiles(latencies)
-    return {"p50": p50, "p95": p95, "p99": p99, "throughput": len(latencies) / (time.perf_counter() - started),
-            "5xx": server_errors[0], "broken": broken[0], "route": percentiles(routes)[0]}
+    return {"latencies": latencies, "routes": routes, "5xx": server_errors[0], "broken": broken[0],
+            "seconds": time.perf_counter() - started}
+
+
+def one_client(url: str, name: str, path: Path, bodies: list[bytes], requests: int, params: dict
+               ) -> tuple[dict, list[float]]:
+    """One client over HTTP in ROUNDS blocks, each right after a block of the same steps in-process (`path`
+    None: none), so that the machine's speed, which drifts between minutes here, moves both alike: the pooled
+    HTTP block and the pooled in-process latencies."""
+    blocks, local = [], []
+    for _ in range(ROUNDS):
+        if path is not None:
+            local += in_process(path, bodies, max(1, requests // ROUNDS))
+        blocks.append(over_http(url, name, bodies, 1, max(1, requests // ROUNDS), params))
+    pooled = {key: sum((block[key] for block in blocks), [] if key in ("latencies", "routes") else 0)
+              for key in blocks[0]}
+    return pooled, local
+
+
+def summary(block: dict) -> dict:
+    p50, p95, p99 = percentiles(block["latencies"])
+    return {"p50": p50, "p95": p95, "p99": p99, "throughput": len(block["latencies"]) / block["seconds"],
+            "5xx": block["5xx"], "broken": block["broken"], "route": percentiles(block["routes"])[0]}
 
 
 class Builds:
@@ -189,8 +215,6 @@ def main() -> None:
         if args.build:
             write_street(sequences / "load", 2000, points=4000)
         points = {name: len(bodies[0]) // 16 for name, bodies in databases.items()}
-        local = {name: in_process(data / "databases" / name, bodies, args.requests // 2)
-                 for name, bodies in databases.items()}
         with Server(data, demo="true", api_key_hashes=f'["{hash_key(KEY)}"]') as server:
             print(f"\n{'database':<20} {'points':>7} {'clients':>7} {'build':>5} {'p50 ms':>8} {'p95 ms':>8} "
                   f"{'p99 ms':>8} {'q/s':>6} {'5xx':>4} {'conn':>4} {'route p50':>9} {'in-proc p50':>11} "
@@ -198,11 +222,13 @@ def main() -> None:
             for name, bodies in {**databases, "demo": demo_scans}.items():
                 params = {"verify_top": 0} if name != "demo" else {}
                 for building in (False, True) if args.build else (False,):
-                    rows = {}
+                    rows, path = {}, None if name == "demo" else data / "databases" / name
                     with Builds(server.url) if building else nullcontext():
+                        block, local = one_client(server.url, name, path, bodies, args.requests, params)
+                        reference = percentiles(local)[0] if local else None
                         for clients in (1, 4, 16):
-                            rows[clients] = row = over_http(server.url, name, bodies, clients, args.requests, params)
-                            reference = local.get(name)
+                            rows[clients] = row = summary(block if clients == 1 else over_http(
+                                server.url, name, bodies, clients, args.requests, params))
                             ratio = f"{row['p50'] / reference:>12.2f}" if reference else f"{'-':>12}"
                             print(f"{name:<20} {points.get(name, len(bodies[0]) // 16):>7} {clients:>7} "
                                   f"{'yes' if building else 'no':>5} {row['p50']:>8.1f} {row['p95']:>8.1f} "
