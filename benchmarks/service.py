@@ -14,9 +14,9 @@ query's latency is HTTP, the body's transfer and the answer's JSON), the in-proc
 (decode, encode on one thread, search; for `demo` that is left out) and HTTP over in-process; then, per
 database, the throughput at 16 clients over the best of 1-16 and p99 over p50 at 16. The one-client row and the
 in-process figure come from three blocks of each, taken in turn, since the machine's speed drifts from one
-minute to the next by as much as the ratio is meant to show. `--build` repeats every level (the in-process
-blocks too) while build jobs encode a 4000-point street sequence with bspr into another database (one after
-the other, in the service's job worker).
+minute to the next by as much as the ratio is meant to show. `--build` repeats every level while build jobs
+encode a 4000-point street sequence with bspr into another database (one after the other, in the service's job
+worker); its rows are divided by the idle in-process figure.
 
     .venv/bin/python benchmarks/service.py [--sizes 10000 100000] [--requests 64] [--build]
 
@@ -220,12 +220,14 @@ def main() -> None:
                   f"{'p99 ms':>8} {'q/s':>6} {'5xx':>4} {'conn':>4} {'route p50':>9} {'in-proc p50':>11} "
                   f"{'HTTP/in-proc':>12}")
             for name, bodies in {**databases, "demo": demo_scans}.items():
-                params = {"verify_top": 0} if name != "demo" else {}
+                params, reference = {"verify_top": 0} if name != "demo" else {}, None
                 for building in (False, True) if args.build else (False,):
-                    rows, path = {}, None if name == "demo" else data / "databases" / name
+                    # beside a build, this process lacks the service's OpenMP settings (one bspr query took 282 ms
+                    # here against 133 ms over HTTP, 06:31), so rows with builds keep the idle reference
+                    rows, path = {}, None if name == "demo" or building else data / "databases" / name
                     with Builds(server.url) if building else nullcontext():
                         block, local = one_client(server.url, name, path, bodies, args.requests, params)
-                        reference = percentiles(local)[0] if local else None
+                        reference = percentiles(local)[0] if local else reference
                         for clients in (1, 4, 16):
                             rows[clients] = row = summary(block if clients == 1 else over_http(
                                 server.url, name, bodies, clients, args.requests, params))
