@@ -1,11 +1,11 @@
-"""Milliseconds per scan (preprocessing and forward pass) of each encoder on CPU, at batch 1 and 16.
+"""Milliseconds per scan (preprocessing and forward pass) of each encoder on CPU, at batch 1 and 16 (`--batch`).
 
 Scans: the four real KITTI 00 fixtures (HDL-64E, about 120k points each), each also rotated by three yaws,
-so a batch of 16 holds 16 different clouds. The first encoder (ScanContext) is the baseline; each one's time is
+so a batch of up to 16 holds different clouds. The first encoder (ScanContext) is the baseline; each one's time is
 also printed as a ratio to it. For an encoder that re-ranks, also the milliseconds to re-rank 10 candidates.
 Learned encoders use their bundled weights when installed, else random weights (the speed is the same); an
 encoder is NAME or NAME=CHECKPOINT_FOLDER, either followed by encoder options (`bspr,fov_deg=70.4`).
-Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5] [--encoders SPEC...]`; with
+Run: `.venv/bin/python benchmarks/encode_speed.py [--threads 2] [--repeats 5] [--batch 16] [--encoders SPEC...]`; with
 `LIDARPLACE_KEEP_FREED_MEMORY=0` in the environment, with glibc's own malloc thresholds (`lidarplace.models.allocator`).
 """
 
@@ -66,21 +66,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--batch", type=int, default=16, choices=range(2, 17), metavar="2..16",
+                        help="the size of the batched column")
     parser.add_argument("--encoders", nargs="+", default=["scancontext", "bspr", "logpr"],
                         help="the first is the baseline of the ratios")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     clouds = scans()
+    batched = clouds[:args.batch]
     print(f"torch threads {args.threads}; {len(clouds)} scans of {np.mean([len(c) for c in clouds]):.0f} points "
           f"on average; best of {args.repeats} runs; freed memory kept: {'yes' if keep_freed_memory() else 'no'}")
     width = max(12, *(len(spec) + 2 for spec in args.encoders))
     print(f"{'encoder':<{width}}{'weights':<11}{'parameters':>11}{'batch 1 ms':>12}{'prepare ms':>12}"
-          f"{'batch 16 ms/scan':>18}{'vs ' + args.encoders[0]:>16}{'rerank 10 ms':>14}")
+          f"{f'batch {args.batch} ms/scan':>18}{'vs ' + args.encoders[0]:>16}{'rerank 10 ms':>14}")
     baseline = None
     for name in args.encoders:
         encoder, weights = encoder_named(name)
         single = best_ms(lambda encoder=encoder: encoder.describe_batch(clouds[:1]), args.repeats)
-        batch = best_ms(lambda encoder=encoder: encoder.describe_batch(clouds), args.repeats) / len(clouds)
+        batch = best_ms(lambda encoder=encoder: encoder.describe_batch(batched), args.repeats) / len(batched)
         if isinstance(encoder, LearnedEncoder):
             prepare = best_ms(lambda encoder=encoder: encoder.prepare(clouds[0]), args.repeats)
             parameters = encoder.parameter_count

@@ -60,6 +60,9 @@ BASES = sorted((DATA / "kitti00").glob("*.bin")) + sorted((DATA / "kitti08_pair"
 BATCH = 5000
 KEY = "bench"
 ROUNDS = 3  # blocks of one client, each after an in-process block
+# queries each of several clients sends at least: with 4 each, the block's start and end, when fewer clients are
+# busy, took 16 bspr clients to 0.71 of the best throughput, against 0.93-1.07 with 20 each (2026-12-24 06:50)
+PER_CLIENT = 20
 
 
 def fill_scancontext(path: Path, count: int, rng: np.random.Generator) -> None:
@@ -195,7 +198,8 @@ class Builds:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
-    parser.add_argument("--requests", type=int, default=64, help="Queries per database and number of clients.")
+    parser.add_argument("--requests", type=int, default=64, help="Queries per database and number of clients "
+                        f"(at least {PER_CLIENT} a client).")
     parser.add_argument("--build", action="store_true", help="Also measure while build jobs run.")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
@@ -230,7 +234,7 @@ def main() -> None:
                         reference = percentiles(local)[0] if local else reference
                         for clients in (1, 4, 16):
                             rows[clients] = row = summary(block if clients == 1 else over_http(
-                                server.url, name, bodies, clients, args.requests, params))
+                                server.url, name, bodies, clients, max(args.requests, PER_CLIENT * clients), params))
                             ratio = f"{row['p50'] / reference:>12.2f}" if reference else f"{'-':>12}"
                             print(f"{name:<20} {points.get(name, len(bodies[0]) // 16):>7} {clients:>7} "
                                   f"{'yes' if building else 'no':>5} {row['p50']:>8.1f} {row['p95']:>8.1f} "
