@@ -61,7 +61,7 @@ BATCH = 5000
 KEY = "bench"
 ROUNDS = 3  # blocks of one client, each after an in-process block
 # queries each of several clients sends at least: with 4 each, the block's start and end, when fewer clients are
-# busy, took 16 bspr clients to 0.71 of the best throughput, against 0.93-1.07 with 20 each (2026-12-24 06:50)
+# busy, took 16 bspr clients to 0.71 of the best throughput, against 0.98-1.00 with 20 each (2026-12-24 06:50-07:05)
 PER_CLIENT = 20
 
 
