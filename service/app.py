@@ -48,8 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="lidarplace", version=lidarplace.__version__, lifespan=lifespan,
                   description="LiDAR place recognition: top-N places and pose for a scan.")
     app.state.settings = settings
-    app.state.databases = Databases(settings)
     app.state.jobs = JobManager(settings)
+    app.state.databases = Databases(settings, app.state.jobs.encoding_here)
     app.state.metrics = Metrics(app)
     install_error_handlers(app)
     for router in (databases.router, places.router, query.router, jobs.router):

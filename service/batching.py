@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +37,9 @@ class _Pending:
 
 
 class EncodeBatcher:
-    def __init__(self, encoder: Encoder, max_batch: int, max_queued: int, wait_s: float = 0.0, threads: int = 1):
+    def __init__(self, encoder: Encoder, max_batch: int, max_queued: int, wait_s: float = 0.0,
+                 threads: Callable[[], int] = lambda: 1):
+        """`threads`: the torch threads of the next batch, asked before each."""
         self.encoder, self.max_batch, self.max_queued, self.wait_s = encoder, max_batch, max_queued, wait_s
         self.threads = threads
         self.batches: deque[int] = deque(maxlen=1000)  # the sizes of the last batches run, for tests
@@ -80,8 +83,10 @@ class EncodeBatcher:
             return [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
 
     def _run(self) -> None:
-        own_torch_threads(self.threads)
+        threads = None
         while (batch := self._next_batch()) is not None:
+            if (wanted := self.threads()) != threads:
+                own_torch_threads(threads := wanted)
             try:
                 described = self.encoder.describe_batch([pending.points for pending in batch])
             except Exception:  # one bad scan must not fail the others: each alone, with its own error

@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 import shutil
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,8 +49,9 @@ def _load_pose_model(folder: Path):
 
 
 class Databases:
-    def __init__(self, settings: Settings):
-        self.root, self.settings = settings.databases_dir, settings
+    def __init__(self, settings: Settings, jobs_encoding: Callable[[], bool] = lambda: False):
+        """`jobs_encoding`: whether a job process encodes on this machine meanwhile (the job manager's)."""
+        self.root, self.settings, self.jobs_encoding = settings.databases_dir, settings, jobs_encoding
         self._mutex = threading.Lock()
         self._readers: dict[str, _Handle] = {}
         self._batchers: dict[str, EncodeBatcher] = {}
@@ -136,9 +137,15 @@ class Databases:
                 if batcher is None:
                     settings = self.settings
                     batcher = EncodeBatcher(encoder, settings.encode_max_batch, settings.encode_max_queued,
-                                            settings.encode_wait_ms / 1e3, settings.encode_threads)
+                                            settings.encode_wait_ms / 1e3, self._encode_threads)
                     self._batchers[config_hash] = batcher
         return batcher
+
+    def _encode_threads(self) -> int:
+        """torch threads of the next batch: one while a job encodes here, since a team of two beside a busy job
+        process waits on every parallel region for the other core (one bspr query 72.8-85.5 ms with two, 36.0-39.6
+        with one, 24-30 with two on the idle machine; docs/service.md)."""
+        return 1 if self.jobs_encoding() else self.settings.encode_threads
 
     def pose_model(self, name: str, database: PlaceDatabase):
         """The map-free pose model the database carries (`train-pose --db`), or None; loaded again

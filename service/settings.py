@@ -35,8 +35,9 @@ class Settings(BaseSettings):
                                                    "already, and more OpenMP threads per search made it 10x "
                                                    "slower on a busy 2-core machine (benchmarks/service.py).")
     encode_threads: int = Field(os.cpu_count() or 1, ge=1, description="torch threads of the one thread per "
-                                "encoder that encodes every query's scan; every other thread runs torch on one, "
-                                "so that OpenMP teams hold no more threads than the CPUs.")
+                                "encoder that encodes every query's scan (one while a job encodes on this "
+                                "machine); every other thread runs torch on one, so that OpenMP teams hold no "
+                                "more threads than the CPUs.")
     encode_max_batch: int = Field(8, ge=1, description="Most query scans encoded in one forward pass (bspr: 15.0-15.9 "
                                   "ms a scan at 8, 17.2-18.1 at 16; benchmarks/encode_speed.py --batch).")
     encode_max_queued: int = Field(64, ge=1, description="Query scans that may wait for an encoder; past them a "

@@ -88,3 +88,43 @@ def test_past_the_queue_bound_a_query_is_refused_with_retry_after():
     assert sum(result is not None for result in results) == 6 - len(refused) >= 3
     with pytest.raises(Busy, match="shutting down"):
         batcher.describe(street_scan(0, 2000)[:, :3])
+
+
+def test_each_batch_runs_on_the_torch_threads_asked_for_just_before_it():
+    import torch
+
+    class ThreadCountingEncoder(SlowEncoder):
+        def describe_batch(self, clouds):
+            self.counts.append(torch.get_num_threads())
+            return super().describe_batch(clouds)
+
+    encoder = ThreadCountingEncoder(0.0)
+    encoder.counts = []
+    wanted = [2]
+    batcher = EncodeBatcher(encoder, max_batch=8, max_queued=64, threads=lambda: wanted[0])
+    cloud = street_scan(3, 2000)[:, :3]
+    try:
+        batcher.describe(cloud)
+        wanted[0] = 1  # as when a job process starts encoding on this machine
+        batcher.describe(cloud)
+        wanted[0] = 2
+        batcher.describe(cloud)
+    finally:
+        batcher.close()
+    assert encoder.counts == [2, 1, 2]
+
+
+def test_queries_encode_on_one_thread_while_a_job_encodes_here(tmp_path):
+    from lidarplace.service.databases import Databases
+    from lidarplace.service.jobs.manager import JobManager
+    from lidarplace.service.settings import Settings
+
+    settings = Settings(data=tmp_path, encode_threads=2)
+    jobs = JobManager(settings)
+    databases = Databases(settings, jobs.encoding_here)
+    assert databases._encode_threads() == 2
+    jobs._processes["job"] = object()  # a worker process running
+    assert databases._encode_threads() == 1
+    remote = JobManager(Settings(data=tmp_path, ray_address="ray-head:10001"))
+    remote._processes["job"] = object()  # its worker encodes on the cluster
+    assert Databases(settings, remote.encoding_here)._encode_threads() == 2

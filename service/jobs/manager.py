@@ -57,6 +57,11 @@ class JobManager:
             process.terminate()
             process.wait()
 
+    def encoding_here(self) -> bool:
+        """Whether a job runs in a worker process on this machine and encodes here (not on a remote Ray
+        cluster), so that it takes CPUs."""
+        return bool(self._processes) and self.settings.ray_address in (None, "local")
+
     def _loop(self) -> None:
         while not self._stop.wait(POLL_SECONDS):
             self._reap()
