@@ -8,10 +8,12 @@ Starts uvicorn on 127.0.0.1 (a free port) with its default settings over a tempo
   000094;
 - `demo`: the demo database as `make serve` builds it (place scans and pose model), queried as the README
   does (default verify_top: one registration, and the map-free pose).
-For each database and number of clients it prints p50, p95 and p99 latency, queries a second, the 5xx answers
-and connection errors, the p50 of the route's own `timings_ms.total` (decode to search or pose: the rest of a
-query's latency is HTTP, the body's transfer and the answer's JSON), the in-process p50 of what the route runs
-(decode, encode on one thread, search; for `demo` that is left out) and HTTP over in-process; then, per
+For each database and number of clients (and one client sending a query every 0.1 s, `1@10Hz`, as a sensor
+would, where the others send each query as soon as the last is answered) it prints p50, p95 and p99 latency,
+queries a second, the 5xx answers and connection errors, the p50 of the route's own `timings_ms.total` (decode
+to search or pose: the rest of a query's latency is HTTP, the body's transfer and the answer's JSON), the
+in-process p50 of what the route runs (decode, encode on one thread, search; for `demo` that is left out) and
+HTTP over in-process; then, per
 database, the throughput at 16 clients over the best of 1-16 and p99 over p50 at 16. The one-client row and the
 in-process figure come from three blocks of each, taken in turn, since the machine's speed drifts from one
 minute to the next by as much as the ratio is meant to show. `--build` repeats every level while build jobs
@@ -63,6 +65,10 @@ ROUNDS = 3  # blocks of one client, each after an in-process block
 # queries each of several clients sends at least: with 4 each, the block's start and end, when fewer clients are
 # busy, took 16 bspr clients to 0.71 of the best throughput, against 0.98-1.00 with 20 each (2026-12-24 06:50-07:05)
 PER_CLIENT = 20
+# one client sending a query every 1 / PACED_HZ seconds, as a 10 Hz sensor would: with the service's old short
+# OpenMP spin a bspr query after such a pause took 2-3 times one right after the last
+PACED_HZ = 10
+PACED = f"1@{PACED_HZ}Hz"
 
 
 def fill_scancontext(path: Path, count: int, rng: np.random.Generator) -> None:
@@ -106,14 +112,19 @@ def in_process(path: Path, bodies: list[bytes], requests: int) -> list[float]:
     return latencies[3:]
 
 
-def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: int, params: dict) -> dict:
-    """Latencies and the route's own times (seconds) of `requests` queries from `clients` threads, the 5xx
-    answers, connection errors and the seconds the block took."""
+def over_http(url: str, name: str, bodies: list[bytes], clients: int, requests: int, params: dict,
+              period: float = 0.0) -> dict:
+    """Latencies and the route's own times (seconds) of `requests` queries from `clients` threads, each sending
+    a query every `period` seconds at most (0: each as soon as the last is answered), the 5xx answers,
+    connection errors and the seconds the block took."""
     latencies, routes, server_errors, broken, lock = [], [], [0], [0], threading.Lock()
 
     def run(count: int, offset: int) -> None:
         with httpx.Client(base_url=url, timeout=120) as client:
+            started = time.perf_counter()
             for index in range(count):
+                if index and period:
+                    time.sleep(max(0.0, started + period - time.perf_counter()))
                 started = time.perf_counter()
                 try:
                     body = bodies[(offset + index) % len(bodies)]
@@ -232,9 +243,17 @@ def main() -> None:
                     with Builds(server.url) if building else nullcontext():
                         block, local = one_client(server.url, name, path, bodies, args.requests, params)
                         reference = percentiles(local)[0] if local else reference
-                        for clients in (1, 4, 16):
-                            rows[clients] = row = summary(block if clients == 1 else over_http(
-                                server.url, name, bodies, clients, max(args.requests, PER_CLIENT * clients), params))
+                        for clients in (1, PACED, 4, 16):
+                            if clients == 1:
+                                row = summary(block)
+                            elif clients == PACED:
+                                row = summary(over_http(server.url, name, bodies, 1, args.requests // 2, params,
+                                                        period=1 / PACED_HZ))
+                            else:
+                                row = summary(over_http(server.url, name, bodies, clients,
+                                                        max(args.requests, PER_CLIENT * clients), params))
+                            if clients != PACED:
+                                rows[clients] = row
                             ratio = f"{row['p50'] / reference:>12.2f}" if reference else f"{'-':>12}"
                             print(f"{name:<20} {points.get(name, len(bodies[0]) // 16):>7} {clients:>7} "
                                   f"{'yes' if building else 'no':>5} {row['p50']:>8.1f} {row['p95']:>8.1f} "

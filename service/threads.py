@@ -1,23 +1,23 @@
 """How many OpenMP threads each thread of the service runs torch on: one everywhere, `encode_threads` on the
-encoding threads.
+encoding threads (one of them while a job encodes on this machine, `lidarplace.service.databases`).
 
 libgomp gives every thread that starts parallel work a team of its own, and once the teams of a process hold
 more threads than there are CPUs it stops spinning between parallel regions and sleeps instead. So a thread
 that encodes after another thread has run torch with two threads takes 2.4-2.8 times as long as the same work
 on a process's first thread (`benchmarks/encode_threads.py`, docs/service.md). With one thread everywhere else
-no other team exists: with OMP_NUM_THREADS=1 alone the encoding thread took 0.97 times a main thread's time,
-with the shorter spin below 1.27 times.
+no other team exists: with OMP_NUM_THREADS=1 the encoding thread took 0.97 times a main thread's time.
 
 Three settings make that so:
-- `OMP_NUM_THREADS=1` in the environment before torch loads (`lidarplace serve` sets it, and
-  `GOMP_SPINCOUNT=1000`, unless they are set already): libgomp reads it once, and it is the count of every
-  thread that never set its own, including parallel regions that torch starts without its own setting;
+- `OMP_NUM_THREADS=1` in the environment before torch loads (`lidarplace serve` sets it unless it is set
+  already): libgomp reads it once, and it is the count of every thread that never set its own, including
+  parallel regions that torch starts without its own setting;
 - torch's own default, `set_num_threads(1)` (`create_app`), for a process that loaded torch before;
 - on each encoding thread, libgomp's `omp_set_num_threads`, which is per thread, where torch's
   `set_num_threads` would also change the count every other thread takes at its first parallel work.
-Job workers are processes of their own: they get the environment the service had before it set the defaults,
-with OMP_WAIT_POLICY=PASSIVE. With both processes spinning at libgomp's default, one bspr client's p50 was
-1394 ms while build jobs ran, 116.6 ms with these settings (`benchmarks/service.py --build`, docs/service.md).
+Job workers are processes of their own: they get the environment the service had before it set the default,
+with OMP_WAIT_POLICY=PASSIVE. libgomp's spin between parallel regions is left at its default: a short one
+(GOMP_SPINCOUNT=1000, the service's until 2026-12-24) made a bspr query that came 200 ms after the last take
+62.9 ms instead of 24.0, since every parallel region then woke a sleeping thread (docs/service.md).
 """
 
 from __future__ import annotations
@@ -27,9 +27,8 @@ import os
 import sys
 from pathlib import Path
 
-# libgomp reads these once, when torch loads: one thread unless a thread asks for more, and workers that spin
-# 1000 times (not 300,000) at a barrier before they sleep, so that a build job's threads get the CPUs back
-OPENMP_DEFAULTS = {"OMP_NUM_THREADS": "1", "GOMP_SPINCOUNT": "1000"}
+# libgomp reads it once, when torch loads: one thread unless a thread asks for more
+OPENMP_DEFAULTS = {"OMP_NUM_THREADS": "1"}
 _set_here: set[str] = set()  # the defaults this process set itself
 
 

@@ -46,6 +46,6 @@ def test_the_service_sets_its_openmp_defaults_before_torch_loads_and_passive_one
 
     bare = {key: value for key, value in os.environ.items()
             if key not in ("OMP_NUM_THREADS", "GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
-    assert run(bare) == {"environment": ["1", "1000", None], "torch": 1, "child": [None, None, "PASSIVE"]}
-    assert run({**bare, "OMP_NUM_THREADS": "2", "OMP_WAIT_POLICY": "ACTIVE"}) == {
-        "environment": ["2", "1000", "ACTIVE"], "torch": 2, "child": ["2", None, "ACTIVE"]}
+    assert run(bare) == {"environment": ["1", None, None], "torch": 1, "child": [None, None, "PASSIVE"]}
+    assert run({**bare, "OMP_NUM_THREADS": "2", "OMP_WAIT_POLICY": "ACTIVE", "GOMP_SPINCOUNT": "1000"}) == {
+        "environment": ["2", "1000", "ACTIVE"], "torch": 2, "child": ["2", "1000", "ACTIVE"]}
