@@ -181,15 +181,21 @@ class BSPR(LearnedEncoder):
     network_defaults = BSPR_DEFAULTS
     preprocess_defaults = BSPR_PREPROCESS
 
-    view_options = ("fov_deg",)
+    view_options = ("fov_deg", "points")
 
     def with_view(self, preprocess: dict[str, Any], view: dict[str, Any]) -> dict[str, Any]:
         """`fov_deg`: degrees of azimuth the sensor sees ahead (+x), e.g. 70.4 for a Livox Avia (its sensor
-        profile's horizontal field of view); left out of the config at 360."""
+        profile's horizontal field of view); left out of the config at 360. `points`: how many points the sparse
+        branch samples (the checkpoint's own by default, 1024 for the bundled weights); its NetVLAD takes any
+        number, and 512 trades a few tenths of a point of recall@1 for a quarter of the time (docs/encoders.md)."""
         fov = view.get("fov_deg", preprocess.get("fov_deg", 360.0))
         if isinstance(fov, bool) or not isinstance(fov, int | float) or not 0 < fov <= 360:
             raise EncoderError(f"fov_deg must be a number of degrees of azimuth in (0, 360], got {fov!r}")
-        kept = {key: value for key, value in preprocess.items() if key != "fov_deg"}
+        points = view.get("points", preprocess["points"])
+        if isinstance(points, bool) or not isinstance(points, int) or points < preprocess["neighbours"]:
+            raise EncoderError(f"points must be a whole number of sampled points, at least the "
+                               f"{preprocess['neighbours']} neighbours of each, got {points!r}")
+        kept = {key: value for key, value in preprocess.items() if key != "fov_deg"} | {"points": points}
         return kept if fov == 360 else {**kept, "fov_deg": float(fov)}
 
     @property

@@ -244,6 +244,25 @@ def test_a_field_of_view_changes_the_grid_the_convolutions_and_the_identity(bund
     assert encoder_from_identity(narrow.identity).config_hash == narrow.config_hash
 
 
+def test_fewer_points_are_the_checkpoint_with_that_config_and_a_database_identity_of_their_own(bundled, kitti,
+                                                                                               tmp_path):
+    fewer = get_encoder("bspr", points=512)
+    assert fewer.preprocess["points"] == 512 and fewer.config_hash != bundled.config_hash
+    assert len(fewer.network_inputs(fewer.prepare(kitti[0]), 0)["points"]) == 512
+    folder = tmp_path / "bspr-512"
+    folder.mkdir()
+    for path in learned.BUNDLED.joinpath("bspr").iterdir():
+        (folder / path.name).write_bytes(path.read_bytes())
+    config = json.loads((folder / "config.json").read_text())
+    config["config"]["preprocess"]["points"] = 512
+    (folder / "config.json").write_text(json.dumps(config))
+    edited = get_encoder("bspr", checkpoint=folder)
+    ours, theirs = fewer.describe(kitti[0]), edited.describe(kitti[0])
+    assert np.array_equal(ours.vector, theirs.vector) and np.array_equal(ours.payload, theirs.payload)
+    assert encoder_from_identity(fewer.identity).config_hash == fewer.config_hash
+    assert not np.allclose(ours.vector, bundled.describe(kitti[0]).vector)
+
+
 def test_rerank_across_a_field_of_view_finds_the_yaw(kitti):
     narrow = get_encoder("bspr", fov_deg=70.4)
     scan, other = kitti
@@ -260,9 +279,12 @@ def test_rerank_across_a_field_of_view_finds_the_yaw(kitti):
 @pytest.mark.parametrize("options, message", [
     ({"fov_deg": 0}, r"fov_deg must be a number of degrees of azimuth in \(0, 360\], got 0"),
     ({"fov_deg": "wide"}, "fov_deg must be a number"),
-    ({"points": 512}, "options points cannot change a trained bspr checkpoint.*it takes fov_deg"),
+    ({"neighbours": 8}, "options neighbours cannot change a trained bspr checkpoint.*it takes fov_deg, points"),
+    ({"points": 8}, "points must be a whole number of sampled points, at least the 12 neighbours of each, got 8"),
+    ({"points": 512.0}, "points must be a whole number"),
+    ({"points": True}, "points must be a whole number"),
 ])
-def test_bad_field_of_view_options(options, message):
+def test_bad_view_options(options, message):
     with pytest.raises(EncoderError, match=message):
         get_encoder("bspr", **options)
 
