@@ -13,12 +13,11 @@ would, where the others send each query as soon as the last is answered) it prin
 queries a second, the 5xx answers and connection errors, the p50 of the route's own `timings_ms.total` (decode
 to search or pose: the rest of a query's latency is HTTP, the body's transfer and the answer's JSON), the
 in-process p50 of what the route runs (decode, encode on one thread, search; for `demo` that is left out) and
-HTTP over in-process; then, per
-database, the throughput at 16 clients over the best of 1-16 and p99 over p50 at 16. The one-client row and the
-in-process figure come from three blocks of each, taken in turn, since the machine's speed drifts from one
-minute to the next by as much as the ratio is meant to show. `--build` repeats every level while build jobs
-encode a 4000-point street sequence with bspr into another database (one after the other, in the service's job
-worker); its rows are divided by the idle in-process figure.
+HTTP over in-process; then, per database, the throughput at 16 clients over the best of 1-16 and p99 over p50
+at 16. The one-client row and the in-process figure come from three blocks of each, taken in turn, since the
+machine's speed drifts from one minute to the next by as much as the ratio is meant to show. `--build` repeats
+every level while build jobs encode a 4000-point street sequence with bspr into another database (one after the
+other, in the service's job worker); its rows are divided by the idle in-process figure.
 
     .venv/bin/python benchmarks/service.py [--sizes 10000 100000] [--requests 64] [--build]
 
@@ -66,7 +65,7 @@ ROUNDS = 3  # blocks of one client, each after an in-process block
 # busy, took 16 bspr clients to 0.71 of the best throughput, against 0.98-1.00 with 20 each (2026-12-24 06:50-07:05)
 PER_CLIENT = 20
 # one client sending a query every 1 / PACED_HZ seconds, as a 10 Hz sensor would: with the service's old short
-# OpenMP spin a bspr query after such a pause took 2-3 times one right after the last
+# OpenMP spin one bspr client took 43.0 ms in this row against 32.9 back to back (2026-12-24 07:32)
 PACED_HZ = 10
 PACED = f"1@{PACED_HZ}Hz"
 
