@@ -23,7 +23,7 @@ from lidarplace.evaluation.report import build_manifest, file_sha256, summary_li
 from lidarplace.evaluation.retrieval import RetrievalError, Search
 from lidarplace.evaluation.scoring import EvaluationError, Session, evaluate_session_pairs, evaluate_within_sequence
 from lidarplace.index.cluster import ClusterError
-from lidarplace.models.encoder import EncoderError
+from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError
 from lidarplace.scans.poses import read_kitti_poses, read_times
 from lidarplace.scans.sequence import Sequence, SequenceError, open_sequence
 
@@ -139,7 +139,8 @@ def evaluate(
     session: list[Path] = typer.Option([], help="A session (repeatable): every ordered pair is scored."),
     protocol: str = typer.Option(..., help=PROTOCOL_HELP),
     out: Path = typer.Option(..., help="Report folder: report.json, queries.csv, pr_curve.png, recall_at_n.png."),
-    encoder: str = typer.Option(None, help="Encode every frame with this encoder (e.g. scancontext)."),
+    encoder: str = typer.Option(None, help="Encode every frame with this encoder (e.g. scancontext; default "
+                                f"{DEFAULT_ENCODER} unless descriptor files are given)."),
     encoder_option: list[str] = typer.Option([], help="Encoder config field, KEY=VALUE (repeatable)."),
     sensor: str = typer.Option(None, help="With --encoder: the scans' sensor profile; one that sees less than "
                                "360 degrees (livox-avia) sets the encoder's fov_deg."),
@@ -163,9 +164,11 @@ def evaluate(
         paths, files = _sessions(sequence, db_sequence, query_sequence, session, descriptors, db_descriptors,
                                  query_descriptors, session_descriptors)
         _kind_check(chosen, sequence is not None)
-        if (encoder is None) == (files is None):
+        if encoder is not None and files is not None:
             raise UsageError("give either --encoder NAME or descriptor files (--descriptors, --db-descriptors "
-                             "with --query-descriptors, or --session-descriptors)")
+                             "with --query-descriptors, or --session-descriptors), not both")
+        if encoder is None and files is None:
+            encoder = DEFAULT_ENCODER
         if rerank and encoder is None:
             raise UsageError("--rerank needs --encoder: descriptor files carry no payloads to re-rank")
         if (ray is not None or ray_workers is not None) and encoder is None:

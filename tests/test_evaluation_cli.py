@@ -159,11 +159,19 @@ def test_groundtruth_from_pose_files_finds_the_published_kitti00_count(tmp_path)
     assert both.exit_code == 2 and "one of them" in both.output
 
 
+def test_without_an_encoder_or_descriptors_the_default_encoder_encodes(sessions, tmp_path):
+    done = run("evaluate", "--sequence", sessions / "morning", "--protocol", "kitti-logg3d", "--out", tmp_path)
+    assert done.exit_code == 0, done.output
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["manifest"]["descriptors"]["encoder"]["name"] == "bspr"
+    assert np.load(tmp_path / "descriptors_morning.npy").shape == (FRAMES, 256)
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["--protocol", "kitti"], "unknown protocol 'kitti'"),
     (["--protocol", "kitti-logg3d", "--set", "radius=5"], "unknown protocol field(s) 'radius'"),
     (["--protocol", "pnv"], "it needs a database session"),
-    (["--protocol", "kitti-logg3d", "--encoder", "scancontext", "--descriptors", "x.npy"], "give either"),
+    (["--protocol", "kitti-logg3d", "--encoder", "scancontext", "--descriptors", "x.npy"], "not both"),
     (["--protocol", "kitti-logg3d", "--encoder", "nope"], "unknown encoder 'nope'"),
     (["--protocol", "kitti-logg3d", "--descriptors", "missing.npy"], "not a .npy descriptor array"),
     (["--protocol", "kitti-logg3d", "--descriptors", "x.npy", "--rerank"], "--rerank needs --encoder"),
