@@ -251,14 +251,13 @@ def main() -> None:
                             else:
                                 row = summary(over_http(server.url, name, bodies, clients,
                                                         max(args.requests, PER_CLIENT * clients), params))
-                            if clients != PACED:
-                                rows[clients] = row
+                            rows[clients] = row
                             ratio = f"{row['p50'] / reference:>12.2f}" if reference else f"{'-':>12}"
                             print(f"{name:<20} {points.get(name, len(bodies[0]) // 16):>7} {clients:>7} "
                                   f"{'yes' if building else 'no':>5} {row['p50']:>8.1f} {row['p95']:>8.1f} "
                                   f"{row['p99']:>8.1f} {row['throughput']:>6.1f} {row['5xx']:>4} {row['broken']:>4} "
                                   f"{row['route']:>9.1f} {reference or float('nan'):>11.1f} {ratio}")
-                    best = max(row["throughput"] for row in rows.values())
+                    best = max(rows[clients]["throughput"] for clients in (1, 4, 16))
                     print(f"{'':<20} 16 clients: throughput {rows[16]['throughput'] / best:.2f} of the best, "
                           f"p99 {rows[16]['p99'] / rows[16]['p50']:.2f} x p50")
 

@@ -36,6 +36,7 @@ from lidarplace.index.verify import (
     uncalibrated_confidence,
 )
 from lidarplace.scans.poses import pose_errors
+from lidarplace.scans.preprocess import transform_points
 from lidarplace.scans.projections import in_view
 
 FAR_M, RIGHT_M, RIGHT_DEG = 20.0, 1.0, 5.0
@@ -49,8 +50,8 @@ def verified(fitness: float, peak: float) -> bool:
 def within_view(query: np.ndarray, place: np.ndarray, place_T_query: np.ndarray, fov_deg: float
                 ) -> tuple[float, float]:
     """Fitness and peak on the query points that place_T_query puts inside the place's view."""
-    moved = query @ place_T_query[:3, :3].T + place_T_query[:3, 3]
-    fitness, _, _, peak = registration_quality(query[in_view(moved, fov_deg)], place, place_T_query,
+    inside = in_view(transform_points(query, place_T_query), fov_deg)
+    fitness, _, _, peak = registration_quality(query[inside], place, place_T_query,
                                               RegistrationConfig().fitness_distance)
     return fitness, peak
 

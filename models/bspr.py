@@ -187,7 +187,7 @@ class BSPR(LearnedEncoder):
         """`fov_deg`: degrees of azimuth the sensor sees ahead (+x), e.g. 70.4 for a Livox Avia (its sensor
         profile's horizontal field of view); left out of the config at 360. `points`: how many points the sparse
         branch samples (the checkpoint's own by default, 1024 for the bundled weights); its NetVLAD takes any
-        number, and 512 trades a few tenths of a point of recall@1 for a quarter of the time (docs/encoders.md)."""
+        number, and 512 costs 0.1 points of recall@1 for a third less time (docs/encoders.md)."""
         fov = view.get("fov_deg", preprocess.get("fov_deg", 360.0))
         if isinstance(fov, bool) or not isinstance(fov, int | float) or not 0 < fov <= 360:
             raise EncoderError(f"fov_deg must be a number of degrees of azimuth in (0, 360], got {fov!r}")

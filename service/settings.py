@@ -38,8 +38,9 @@ class Settings(BaseSettings):
                                 "encoder that encodes every query's scan (one while a job encodes on this "
                                 "machine); every other thread runs torch on one, so that OpenMP teams hold no "
                                 "more threads than the CPUs.")
-    encode_max_batch: int = Field(8, ge=1, description="Most query scans encoded in one forward pass (bspr: 15.0-15.9 "
-                                  "ms a scan at 8, 17.2-18.1 at 16; benchmarks/encode_speed.py --batch).")
+    encode_max_batch: int = Field(8, ge=1, description="Most query scans encoded in one forward pass (bspr on 2 "
+                                  "threads: 15.0-15.9 ms a scan at 8, 17.2-18.1 at 16; benchmarks/encode_speed.py "
+                                  "--batch).")
     encode_max_queued: int = Field(64, ge=1, description="Query scans that may wait for an encoder; past them a "
                                    "query is answered 503 with Retry-After.")
     encode_wait_ms: float = Field(0.0, ge=0, le=100, description="How long a batch waits for more scans once "

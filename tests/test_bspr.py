@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -249,10 +250,7 @@ def test_fewer_points_are_the_checkpoint_with_that_config_and_a_database_identit
     fewer = get_encoder("bspr", points=512)
     assert fewer.preprocess["points"] == 512 and fewer.config_hash != bundled.config_hash
     assert len(fewer.network_inputs(fewer.prepare(kitti[0]), 0)["points"]) == 512
-    folder = tmp_path / "bspr-512"
-    folder.mkdir()
-    for path in learned.BUNDLED.joinpath("bspr").iterdir():
-        (folder / path.name).write_bytes(path.read_bytes())
+    folder = shutil.copytree(learned.BUNDLED / "bspr", tmp_path / "bspr-512")
     config = json.loads((folder / "config.json").read_text())
     config["config"]["preprocess"]["points"] = 512
     (folder / "config.json").write_text(json.dumps(config))
