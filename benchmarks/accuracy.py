@@ -22,9 +22,9 @@ its own distance (`scancontext`: the column-shift distance, as its reference; `b
 
 `--pose-ranked` adds a row for each encoder that ranks as the service's query does once it registers: its
 LOCATE_K best places, the first `--verify-top` of them registered onto the query (default 3, as `lidarplace
-locate` does; a HTTP query registers 1 unless it asks for more) by `lidarplace.index.verify`, uncalibrated as in
+locate` does; a HTTP query registers 1 unless it asks for more) by `lidarplace.localisation.verify`, uncalibrated as in
 a database no one has calibrated, and where one verifies, the places nearest its pose among those and the ones
-around it (`lidarplace.index.localise`); a query's score stays its best descriptor distance.
+around it (`lidarplace.localisation.locate`); a query's score stays its best descriptor distance.
 
     .venv/bin/python benchmarks/accuracy.py --worlds var/sim/heldout/* --encoders scancontext bspr logpr --hku
     .venv/bin/python benchmarks/accuracy.py --frames 300 --encoders scancontext ringkey --hku
@@ -48,10 +48,10 @@ from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.retrieval import cosine_top_k
 from lidarplace.evaluation.scoring import Session, evaluate_session_pairs, evaluate_within_sequence
 from lidarplace.index.database import RERANK_CANDIDATES, Match
-from lidarplace.index.localise import POSE_NEIGHBOURHOOD, POSE_NEIGHBOURS, nearest_first
-from lidarplace.index.place_scans import DEFAULT_VOXEL, downsample
 from lidarplace.index.store import Place
-from lidarplace.index.verify import verify
+from lidarplace.localisation.locate import POSE_NEIGHBOURHOOD, POSE_NEIGHBOURS, nearest_first
+from lidarplace.localisation.place_scans import DEFAULT_VOXEL, downsample
+from lidarplace.localisation.verify import verify
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.scans.synthetic import KINDS, classify_revisits

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lidarplace.index.odometry import lidar_odometry
+from lidarplace.localisation.odometry import lidar_odometry
 from lidarplace.models.apr_config import AprConfig, AprError, preset
 from lidarplace.models.scene_coordinates import KP_CL_DIM, ScrConfig, window_frames
 from lidarplace.scans.poses import pose_errors, travelled
@@ -223,9 +223,9 @@ def hku_rows(args) -> list[dict]:
 
     from lidarplace.index.build import build_database
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.index.localise import locate
-    from lidarplace.index.place_scans import keep_place_scans
-    from lidarplace.index.verify import RegistrationConfig
+    from lidarplace.localisation.locate import locate
+    from lidarplace.localisation.place_scans import keep_place_scans
+    from lidarplace.localisation.verify import RegistrationConfig
     from lidarplace.models.scancontext import ScanContext
 
     db = args.out / "hku_1" / "scancontext"

@@ -23,11 +23,11 @@ import torch
 
 from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
 from lidarplace.index.build import build_database
-from lidarplace.index.calibrate import Tolerance, calibrate_database
 from lidarplace.index.database import PlaceDatabase
-from lidarplace.index.localise import database_encoder, locate_sequence
-from lidarplace.index.place_scans import keep_place_scans
-from lidarplace.index.verify import METHODS, Calibration, RegistrationConfig
+from lidarplace.localisation.calibrate import Tolerance, calibrate_database
+from lidarplace.localisation.locate import database_encoder, locate_sequence
+from lidarplace.localisation.place_scans import keep_place_scans
+from lidarplace.localisation.verify import METHODS, Calibration, RegistrationConfig
 from lidarplace.models.scancontext import ScanContext
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import open_sequence

@@ -21,7 +21,7 @@ import torch
 from apr import odometry_drift, summary
 from tqdm import tqdm
 
-from lidarplace.index.odometry import lidar_odometry
+from lidarplace.localisation.odometry import lidar_odometry
 from lidarplace.models.apr import place_descriptors
 from lidarplace.models.scene_coordinates import ScanWindow, prepare_scan, solve_window, window_frames
 from lidarplace.scans.poses import travelled

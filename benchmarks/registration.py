@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lidarplace.index.place_scans import downsample
-from lidarplace.index.verify import (
+from lidarplace.localisation.place_scans import downsample
+from lidarplace.localisation.verify import (
     VOXEL_SIZES,
     QueryRegistration,
     Registration,

@@ -1,4 +1,4 @@
-"""How fitness and peak (`lidarplace.index.verify`) tell right alignments from wrong places, per sensor.
+"""How fitness and peak (`lidarplace.localisation.verify`) tell right alignments from wrong places, per sensor.
 
 Each world's sessions are driven one after the other (as `benchmarks/accuracy.py` does); every `--every`-th
 frame with at least 5 frames 30 s older is a query, registered onto its two best bspr candidates among those
@@ -27,7 +27,7 @@ from accuracy import Frames, Ranker, one_after_the_other, sessions_of
 
 from lidarplace.evaluation.encoding import encoder_search
 from lidarplace.index.database import RERANK_CANDIDATES
-from lidarplace.index.verify import (
+from lidarplace.localisation.verify import (
     UNCALIBRATED_FITNESS,
     Calibration,
     RegistrationConfig,

@@ -21,9 +21,9 @@ ENCODER_OPTION_HELP = ("How the database's encoder is built again, KEY=VALUE, e.
 
 
 def _pose_errors() -> tuple[type[Exception], ...]:
-    from lidarplace.index.calibrate import CalibrationError
     from lidarplace.index.errors import DatabaseError
-    from lidarplace.index.verify import VerificationError
+    from lidarplace.localisation.calibrate import CalibrationError
+    from lidarplace.localisation.verify import VerificationError
     from lidarplace.models.apr_config import AprError
     from lidarplace.models.encoder import EncoderError
 
@@ -57,7 +57,7 @@ def place_scans(
     voxel: float = typer.Option(None, help="Voxel size (m) of the stored copies (default 0.25)."),
 ) -> None:
     """Keep a downsampled copy of each place's scan beside the database, for registration."""
-    from lidarplace.index.place_scans import DEFAULT_VOXEL, keep_place_scans
+    from lidarplace.localisation.place_scans import DEFAULT_VOXEL, keep_place_scans
 
     voxel = DEFAULT_VOXEL if voxel is None else voxel
     with _exit_on_bad_input():
@@ -79,7 +79,7 @@ def calibrate(
     encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
 ) -> None:
     """Choose the descriptor-distance and verification thresholds on a sequence and store them in the database."""
-    from lidarplace.index.calibrate import calibrate_database
+    from lidarplace.localisation.calibrate import calibrate_database
 
     with _exit_on_bad_input():
         if not 0 < precision <= 1:
@@ -97,7 +97,7 @@ def calibrate(
 def _pose_model_of(database, pose_model: Path | None):
     """The pose model named on the command line (checked against the database's map), else the database's own, else
     None."""
-    from lidarplace.index.localise import check_pose_model_fits
+    from lidarplace.localisation.locate import check_pose_model_fits
     from lidarplace.training.pose_models import database_pose_model, load_pose_model
 
     if pose_model is None:
@@ -128,7 +128,7 @@ def locate_command(
 ) -> None:
     """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.index.localise import database_encoder, locate, located_json
+    from lidarplace.localisation.locate import database_encoder, locate, located_json
     from lidarplace.scans.io import read_scan
     from lidarplace.scans.poses import read_kitti_poses, read_times
 
@@ -255,7 +255,7 @@ def train_pose(
         attached = None
         if db is not None:
             from lidarplace.index.database import PlaceDatabase
-            from lidarplace.index.localise import check_pose_model_fits
+            from lidarplace.localisation.locate import check_pose_model_fits
 
             with PlaceDatabase.open(db) as database:
                 check_pose_model_fits(database, regressor)
@@ -302,7 +302,7 @@ def loops(
 ) -> None:
     """Detect loop closures in a sequence, verify them, write g2o EDGE_SE3:QUAT lines and a CSV."""
     from lidarplace.evaluation.loops import find_loop_closures, write_closures
-    from lidarplace.index.verify import Calibration
+    from lidarplace.localisation.verify import Calibration
     from lidarplace.models.encoder import get_encoder
     from lidarplace.scans.sequence import open_sequence
 
@@ -338,7 +338,7 @@ def evaluate_pose(
     """Protocol `pose`: position and orientation errors of the verified and APR poses over a query session."""
     from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.index.localise import database_encoder, locate_sequence
+    from lidarplace.localisation.locate import database_encoder, locate_sequence
     from lidarplace.scans.sequence import open_sequence
 
     with _exit_on_bad_input():

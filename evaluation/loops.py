@@ -24,8 +24,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lidarplace.evaluation.retrieval import cosine_top_k
-from lidarplace.index.place_scans import DEFAULT_VOXEL, downsample
-from lidarplace.index.verify import Calibration, QueryRegistration, Registration, RegistrationConfig
+from lidarplace.localisation.place_scans import DEFAULT_VOXEL, downsample
+from lidarplace.localisation.verify import Calibration, QueryRegistration, Registration, RegistrationConfig
 from lidarplace.models.encoder import Encoder
 from lidarplace.scans.io import write_atomic
 from lidarplace.scans.sequence import Sequence

@@ -1,4 +1,5 @@
-"""lidarplace.index: the place database (FAISS vectors, SQLite metadata, exact re-ranking)."""
+"""lidarplace.index: the place database (FAISS or Milvus vectors, SQLite metadata, exact re-ranking) and building
+it from sequences."""
 
 from lidarplace.index.database import Match, PlaceDatabase
 from lidarplace.index.errors import (

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 
 from lidarplace.index.build import build_database
-from lidarplace.index.place_scans import keep_place_scans
+from lidarplace.localisation.place_scans import keep_place_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.synthetic import simulate

@@ -1,5 +1,5 @@
-"""The stages import one way (../shared/DESIGN.md, "Layout"): scans <- models <- index <- evaluation <- training
-<- service <- clients. A stage may import any stage to its left, never one to its right.
+"""The stages import one way (../shared/DESIGN.md, "Layout"): scans <- models <- index <- localisation
+<- evaluation <- training <- service <- clients. A stage may import any stage to its left, never one to its right.
 
 Every .py file of every stage folder is parsed with `ast`, so that an import anywhere counts: at module level,
 inside a function or a `TYPE_CHECKING` block, `import lidarplace.x`, `from lidarplace.x import y`,
@@ -14,7 +14,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "lidarplace"
-STAGES = ["scans", "models", "index", "evaluation", "training", "service", "clients"]  # left to right
+STAGES = ["scans", "models", "index", "localisation", "evaluation", "training", "service", "clients"]  # left to right
 RANK = {stage: rank for rank, stage in enumerate(STAGES)}
 
 

@@ -13,16 +13,16 @@ from typer.testing import CliRunner
 from lidarplace.clients.cli import app
 from lidarplace.evaluation.loops import find_loop_closures, g2o_information, read_g2o_edges
 from lidarplace.index.build import build_database
-from lidarplace.index.calibrate import (
+from lidarplace.index.database import Match
+from lidarplace.localisation.calibrate import (
     CalibrationError,
     Tolerance,
     calibrate_database,
     fit_calibration,
 )
-from lidarplace.index.database import Match
-from lidarplace.index.localise import database_encoder, locate, nearest_first
-from lidarplace.index.place_scans import keep_place_scans
-from lidarplace.index.verify import Calibration
+from lidarplace.localisation.locate import database_encoder, locate, nearest_first
+from lidarplace.localisation.place_scans import keep_place_scans
+from lidarplace.localisation.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
 from lidarplace.scans.poses import pose_errors, write_kitti_poses, write_times
 from lidarplace.scans.sequence import open_sequence, write_sequence
@@ -171,7 +171,7 @@ def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
 
 def test_places_near_the_apr_pose_are_the_ones_within_its_radius(world):
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.index.localise import APR_SEARCH_RADIUS, _near_apr
+    from lidarplace.localisation.locate import APR_SEARCH_RADIUS, _near_apr
 
     root, _ = world
     query = open_sequence(root / "sim" / "01")
@@ -241,7 +241,7 @@ def test_evaluate_pose_reports_verified_errors(world, tmp_path):
 
 
 def test_lidar_odometry_follows_the_drive_from_its_own_scans(world):
-    from lidarplace.index.odometry import lidar_odometry
+    from lidarplace.localisation.odometry import lidar_odometry
 
     root, _ = world
     drive = open_sequence(root / "sim" / "01")

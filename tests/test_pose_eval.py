@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lidarplace.evaluation.pose import PoseProtocol, evaluate_poses, write_pose_report
-from lidarplace.index.verify import yaw_matrix
+from lidarplace.localisation.verify import yaw_matrix
 
 
 def _track(count: int) -> np.ndarray:

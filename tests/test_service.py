@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from test_service_support import street_scan, write_street
 
 from lidarplace.index import PlaceDatabase
-from lidarplace.index.place_scans import PlaceScans
+from lidarplace.localisation.place_scans import PlaceScans
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.io import write_pcd
 from lidarplace.service.app import create_app

@@ -6,8 +6,8 @@ import pytest
 from lidarplace.index import Place, PlaceDatabase
 from lidarplace.index.database import Match
 from lidarplace.index.errors import DatabaseError
-from lidarplace.index.place_scans import PlaceScans, downsample
-from lidarplace.index.verify import (
+from lidarplace.localisation.place_scans import PlaceScans, downsample
+from lidarplace.localisation.verify import (
     Calibration,
     QueryRegistration,
     RegistrationConfig,

@@ -20,7 +20,7 @@ from lidarplace.evaluation.scoring import EvaluationError, evaluate_across_sessi
 from lidarplace.index.build import build_database
 from lidarplace.index.database import read_manifest
 from lidarplace.index.errors import DatabaseNotFoundError
-from lidarplace.index.place_scans import keep_place_scans
+from lidarplace.localisation.place_scans import keep_place_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, Encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.sequence import Sequence, open_sequence
@@ -154,7 +154,7 @@ def evaluate_sequences(params: EvaluateParams) -> list[str]:
 
 
 def run_calibrate(params: CalibrateParams, context: Context) -> dict:
-    from lidarplace.index.calibrate import calibrate_database
+    from lidarplace.localisation.calibrate import calibrate_database
 
     calibration = calibrate_database(
         context.settings.databases_dir / params.database, confined(params.sequence, context.settings.roots),

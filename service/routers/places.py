@@ -9,7 +9,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
 from lidarplace.index import Place, PlaceError
-from lidarplace.index.place_scans import PlaceScans
+from lidarplace.localisation.place_scans import PlaceScans
 from lidarplace.service.auth import require_read, require_write
 from lidarplace.service.errors import NotFound, Unprocessable
 from lidarplace.service.routers.common import databases_of, parse_pose, place_info, settings_of

@@ -15,9 +15,9 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 
 from lidarplace.index import DatabaseError, PlaceFilter
-from lidarplace.index.localise import POSE_METHODS, check_pose_method, check_window, locate, window_poses
-from lidarplace.index.place_scans import PlaceScans
-from lidarplace.index.verify import VerificationError
+from lidarplace.localisation.locate import POSE_METHODS, check_pose_method, check_window, locate, window_poses
+from lidarplace.localisation.place_scans import PlaceScans
+from lidarplace.localisation.verify import VerificationError
 from lidarplace.models.apr_config import AprError
 from lidarplace.scans.poses import from_rows
 from lidarplace.service.auth import require_read

@@ -14,7 +14,7 @@ world_T_place @ place_T_query. Conventions: yaw = atan2(R[1, 0], R[0, 0]) of pla
 ScanContext's candidate_R_query = Rz(yaw).
 
 Confidence: a logistic model of (fitness, inlier RMSE / fitness distance, descriptor distance) fitted by
-`lidarplace.index.calibrate` on a sequence with ground truth; a candidate is verified when its confidence
+`lidarplace.localisation.calibrate` on a sequence with ground truth; a candidate is verified when its confidence
 reaches the calibrated threshold. Without a calibration (say so: `calibrated` is False in every result) a
 candidate is verified when its fitness reaches UNCALIBRATED_FITNESS or, with a fitness of at least
 PEAK_MIN_FITNESS, its peak UNCALIBRATED_PEAK; the confidence is the larger of the fitness and the peak scaled
@@ -38,7 +38,7 @@ import small_gicp
 
 from lidarplace.index.database import Match
 from lidarplace.index.errors import DatabaseError
-from lidarplace.index.place_scans import DEFAULT_VOXEL, PlaceScans, downsample
+from lidarplace.localisation.place_scans import DEFAULT_VOXEL, PlaceScans, downsample
 from lidarplace.models.scancontext import ScanContext
 from lidarplace.scans.io import write_atomic
 from lidarplace.scans.preprocess import as_cloud

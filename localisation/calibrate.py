@@ -22,9 +22,9 @@ import numpy as np
 from sklearn.linear_model import LogisticRegression
 
 from lidarplace.index.database import PlaceDatabase
-from lidarplace.index.localise import Located, database_encoder, locate_sequence
-from lidarplace.index.place_scans import PlaceScans
-from lidarplace.index.verify import Calibration, RegistrationConfig, Verification, verify
+from lidarplace.localisation.locate import Located, database_encoder, locate_sequence
+from lidarplace.localisation.place_scans import PlaceScans
+from lidarplace.localisation.verify import Calibration, RegistrationConfig, Verification, verify
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.sequence import Sequence, open_sequence
 

@@ -1,5 +1,5 @@
 """LiDAR odometry: a drive's poses from its own scans, each registered onto the one before it
-(`lidarplace.index.verify.register`: small_gicp from a ScanContext yaw). What gives a window of earlier scans
+(`lidarplace.localisation.verify.register`: small_gicp from a ScanContext yaw). What gives a window of earlier scans
 their poses in the newest one's frame where the drive has no odometry of its own."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from lidarplace.index.verify import RegistrationConfig, register
+from lidarplace.localisation.verify import RegistrationConfig, register
 from lidarplace.scans.sequence import Sequence
 
 

@@ -27,9 +27,9 @@ import numpy as np
 
 from lidarplace.index.database import Match, PlaceDatabase
 from lidarplace.index.errors import DatabaseError
-from lidarplace.index.place_scans import PlaceScans
 from lidarplace.index.store import PlaceFilter
-from lidarplace.index.verify import Calibration, RegistrationConfig, Verification, verify
+from lidarplace.localisation.place_scans import PlaceScans
+from lidarplace.localisation.verify import Calibration, RegistrationConfig, Verification, verify
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Description, Encoder, EncoderError, encoder_from_identity
 from lidarplace.models.scene_coordinates import check_window_size
