@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lidarplace.evaluation.protocols import Protocol
-from lidarplace.scans.io import write_atomic
+from lidarplace.files import write_atomic
 
 
 class GroundTruthError(ValueError):

@@ -24,10 +24,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lidarplace.evaluation.retrieval import cosine_top_k
+from lidarplace.files import write_atomic
 from lidarplace.localisation.place_scans import DEFAULT_VOXEL, downsample
 from lidarplace.localisation.verify import Calibration, QueryRegistration, Registration, RegistrationConfig
 from lidarplace.models.encoder import Encoder
-from lidarplace.scans.io import write_atomic
 from lidarplace.scans.sequence import Sequence
 
 CSV_FIELDS = ("from_frame", "to_frame", "from_time", "to_time", "descriptor_distance", "fitness", "inlier_rmse",

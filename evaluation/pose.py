@@ -20,8 +20,8 @@ import numpy as np  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
 
 from lidarplace.evaluation.report import save_figure  # noqa: E402
+from lidarplace.files import write_atomic  # noqa: E402
 from lidarplace.localisation.locate import Located  # noqa: E402
-from lidarplace.scans.io import write_atomic  # noqa: E402
 from lidarplace.scans.poses import pose_errors  # noqa: E402
 
 

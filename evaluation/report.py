@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lidarplace.evaluation.protocols import Protocol  # noqa: E402
-from lidarplace.scans.io import write_atomic  # noqa: E402
+from lidarplace.files import write_atomic  # noqa: E402
 
 _PACKAGES = ("lidarplace", "numpy", "scipy", "faiss-cpu", "torch", "open3d-cpu", "pydantic", "matplotlib")
 QUERY_COLUMNS = ("database", "query", "query_id", "top1_id", "distance", "true_distance", "has_positive", "outcome",

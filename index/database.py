@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from lidarplace.files import write_atomic
 from lidarplace.index import store, vectors
 from lidarplace.index.errors import (
     DatabaseError,
@@ -46,7 +47,6 @@ from lidarplace.index.errors import (
 from lidarplace.index.locks import ReadersWriterLock, WriterLock
 from lidarplace.index.store import Place, PlaceFilter
 from lidarplace.models.encoder import Description, Encoder, Reranked
-from lidarplace.scans.io import write_atomic
 
 FORMAT = "lidarplace-place-database/1"
 MANIFEST = "manifest.json"

@@ -19,7 +19,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from lidarplace.scans.io import write_atomic
+from lidarplace.files import write_atomic
 
 EXACT_LIMIT = 100_000
 DEFAULT_NPROBE = 32

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from lidarplace.files import write_atomic
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.errors import DatabaseError
 from lidarplace.index.store import Place
-from lidarplace.scans.io import load_npy, read_scan, write_atomic
+from lidarplace.scans.io import load_npy, read_scan
 from lidarplace.scans.preprocess import crop_range, voxel_downsample
 from lidarplace.scans.sequence import open_sequence
 

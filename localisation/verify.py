@@ -36,11 +36,11 @@ import numpy as np
 import open3d as o3d
 import small_gicp
 
+from lidarplace.files import write_atomic
 from lidarplace.index.database import Match
 from lidarplace.index.errors import DatabaseError
 from lidarplace.localisation.place_scans import DEFAULT_VOXEL, PlaceScans, downsample
 from lidarplace.models.scancontext import ScanContext
-from lidarplace.scans.io import write_atomic
 from lidarplace.scans.preprocess import as_cloud
 
 CALIBRATION_FILE = "pose_calibration.json"

@@ -16,8 +16,8 @@ from typing import Any
 import torch
 from safetensors.torch import load, save
 
+from lidarplace.files import write_atomic
 from lidarplace.models.encoder import EncoderError
-from lidarplace.scans.io import write_atomic
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 import threading
 import zipfile
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lidarplace.files import write_atomic
 from lidarplace.scans.errors import InputError
 from lidarplace.scans.pcd import PCDFormatError, format_pcd, parse_pcd
 from lidarplace.scans.ply import PLYFormatError, parse_ply
@@ -284,30 +284,6 @@ def _as_cloud(points: np.ndarray) -> np.ndarray:
     if points.dtype.kind not in "fiu":
         raise ValueError(f"expected a numeric point array, got dtype {points.dtype}")
     return np.ascontiguousarray(points, dtype=np.float32)
-
-
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
-def write_atomic(path: str | os.PathLike, data: bytes, sync: bool = True) -> None:
-    """Write a file so that it is either whole or absent: temporary file, fsync, rename.
-
-    `sync=False` skips the fsync, for bulk writers that sync once when they are done."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(handle, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give what open() would
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-            stream.flush()
-            if sync:
-                os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def write_kitti_bin(path: str | os.PathLike, points: np.ndarray, sync: bool = True) -> None:

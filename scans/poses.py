@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lidarplace.files import write_atomic
 from lidarplace.scans.errors import InputError
-from lidarplace.scans.io import write_atomic
 
 
 class PoseFileError(InputError):

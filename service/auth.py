@@ -14,7 +14,7 @@ from pathlib import Path
 
 from fastapi import Request
 
-from lidarplace.scans.io import write_atomic
+from lidarplace.files import write_atomic
 from lidarplace.service.errors import Forbidden, Unauthenticated
 from lidarplace.service.settings import Settings
 

@@ -13,8 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from lidarplace.files import write_atomic
 from lidarplace.models.encoder import Encoder, encoder_from_identity, get_encoder
-from lidarplace.scans.io import write_atomic
 from lidarplace.service.errors import Conflict, Unprocessable
 from lidarplace.service.jobs.paths import confined
 from lidarplace.service.settings import Settings

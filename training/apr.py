@@ -49,6 +49,7 @@ from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 from scipy.spatial.transform import Rotation
 
+from lidarplace.files import write_atomic
 from lidarplace.models.apr import (
     AprConfig,
     AprError,
@@ -68,7 +69,6 @@ from lidarplace.models.apr import (
     sample_groups,
     sample_points,
 )
-from lidarplace.scans.io import write_atomic
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import crop_range, transform_points
 from lidarplace.scans.projections import range_image_pixels, range_image_size

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lidarplace.files import write_atomic
 from lidarplace.models.learned import LearnedEncoder
 from lidarplace.scans.errors import InputError
-from lidarplace.scans.io import write_atomic
 from lidarplace.scans.sequence import Sequence, open_sequence
 
 

@@ -8,10 +8,10 @@ import os
 import shutil
 from pathlib import Path
 
+from lidarplace.files import write_atomic
 from lidarplace.models.apr import PoseRegressor
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.scene_coordinates import SceneCoordinateRegressor
-from lidarplace.scans.io import write_atomic
 from lidarplace.training import apr, scene_coordinates
 
 DATABASE_FOLDER = "pose_model"

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lidarplace.files import write_atomic
 from lidarplace.models.apr import ConfidenceModel
 from lidarplace.models.apr_config import AprError
-from lidarplace.scans.io import write_atomic
 
 
 def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LambdaLR:

@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
+from lidarplace.files import write_atomic
 from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.scene_coordinates import (
@@ -55,7 +56,6 @@ from lidarplace.models.scene_coordinates import (
     offset_targets,
     window_frames,
 )
-from lidarplace.scans.io import write_atomic
 from lidarplace.scans.poses import pose_errors, travelled
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.apr import Augmentation, augmentation_transform, error_summary, plot_validation, score_errors
