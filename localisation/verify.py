@@ -31,11 +31,14 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 import open3d as o3d
 import small_gicp
+from pydantic import Field, model_validator
 
+from lidarplace.config import Config
 from lidarplace.files import write_atomic
 from lidarplace.index.database import Match
 from lidarplace.index.errors import DatabaseError
@@ -59,30 +62,45 @@ class VerificationError(ValueError):
     """A registration or verification that cannot run as asked; the message says what was expected."""
 
 
-@dataclass(frozen=True)
-class RegistrationConfig:
-    voxel_sizes: tuple[float, ...] | None = None  # None: VOXEL_SIZES[method]
-    distance_factor: float = 3.0
-    iterations: int = 30
-    method: str = "small-gicp"  # one of METHODS
-    fitness_distance: float = 0.5
-    # initial yaws tried at the coarsest level: the given one and evenly spaced turns from it; the fittest goes on
-    yaw_hypotheses: int = 1
-    # small_gicp's and the quality measure's (open3d takes OpenMP's default, all cores); one, because its threads
-    # spin while they wait: where the other core is busy, two took 5 to 6 times as long (docs/pose.md)
-    threads: int = 1
+class RegistrationConfig(Config):
+    """How a query is registered onto a place's scan (the module's docstring); `lidarplace config show registration`."""
 
-    def __post_init__(self):
-        if self.method not in METHODS:
-            raise VerificationError(f"unknown ICP method {self.method!r}; expected one of {', '.join(METHODS)}")
-        sizes = tuple(float(v) for v in (VOXEL_SIZES[self.method] if self.voxel_sizes is None else self.voxel_sizes))
-        if not sizes or any(not v > 0 for v in sizes):
+    error: ClassVar[type[Exception]] = VerificationError
+
+    voxel_sizes: tuple[float, ...] | None = Field(
+        None, description="metres, coarse to fine, of the ICP levels; none: the method's own (VOXEL_SIZES)")
+    distance_factor: float = Field(3.0, description="correspondence distance of a level, in its voxels")
+    iterations: int = Field(30, description="ICP iterations per level")
+    method: str = Field("small-gicp", description=f"ICP method, one of {', '.join(METHODS)}")
+    fitness_distance: float = Field(0.5, description="metres: a query point with a place point this close is "
+                                                     "an inlier of the fitness")
+    yaw_hypotheses: int = Field(1, description="initial yaws tried at the coarsest level: the given one and evenly "
+                                               "spaced turns from it; the fittest goes on")
+    # one, because its threads spin while they wait: where the other core is busy, two took 5 to 6 times as long
+    # (docs/pose.md)
+    threads: int = Field(1, description="threads of small_gicp and of the quality measure (open3d takes OpenMP's "
+                                        "default, all cores)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _method_sizes(cls, values: Any) -> Any:
+        if isinstance(values, dict):
+            method = values.get("method", "small-gicp")
+            if method not in METHODS:
+                raise VerificationError(f"unknown ICP method {method!r}; expected one of {', '.join(METHODS)}")
+            if values.get("voxel_sizes") is None:
+                values = {**values, "voxel_sizes": VOXEL_SIZES[method]}
+        return values
+
+    @model_validator(mode="after")
+    def _check(self) -> RegistrationConfig:
+        if not self.voxel_sizes or any(not v > 0 for v in self.voxel_sizes):
             raise VerificationError(f"voxel_sizes must be positive metres, got {self.voxel_sizes}")
         if not self.distance_factor > 0 or not self.fitness_distance > 0 or self.iterations < 1 \
                 or self.yaw_hypotheses < 1 or self.threads < 1:
             raise VerificationError("distance_factor, fitness_distance, iterations, yaw_hypotheses and threads "
                                     "must be positive")
-        object.__setattr__(self, "voxel_sizes", sizes)
+        return self
 
 
 @dataclass(frozen=True)
