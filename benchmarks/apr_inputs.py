@@ -15,7 +15,8 @@ import time
 import numpy as np
 import torch
 
-from lidarplace.models.apr import PoseNormalisation, place_descriptors, prepare_inputs, sample_groups
+from lidarplace.models.apr import prepare_inputs, sample_groups
+from lidarplace.models.pose_common import PoseNormalisation, place_descriptors
 from lidarplace.scans.preprocess import crop_range
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.apr import TrainingConfig, _batch, augment, augmentation_transform, prepare_sequence

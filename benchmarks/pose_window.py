@@ -22,7 +22,7 @@ from apr import odometry_drift, summary
 from tqdm import tqdm
 
 from lidarplace.localisation.odometry import lidar_odometry
-from lidarplace.models.apr import place_descriptors
+from lidarplace.models.pose_common import place_descriptors
 from lidarplace.models.scene_coordinates import ScanWindow, prepare_scan, solve_window, window_frames
 from lidarplace.scans.poses import travelled
 from lidarplace.scans.sequence import open_sequence

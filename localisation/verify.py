@@ -49,12 +49,12 @@ from lidarplace.scans.preprocess import as_cloud
 CALIBRATION_FILE = "pose_calibration.json"
 UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.5
 PEAK_SHIFT = 2.0  # metres
-PEAK_POINTS = 4000  # query points the moved alignments are scored on: the full cloud took 45 ms more a candidate
+PEAK_POINTS = 4000  # query points the moved alignments are scored on (a sample: the full cloud is slower)
 PEAK_MIN_FITNESS = 0.2  # the peak is a ratio: on a few inliers it means nothing
 # "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
 VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
 METHODS = tuple(VOXEL_SIZES)
-COVARIANCE_NEIGHBOURS = 10  # small_gicp's default; 20 moved the KITTI poses by < 1 cm and took 1.2-1.6 times as long
+COVARIANCE_NEIGHBOURS = 10  # small_gicp's default; more neighbours cost time and barely move the poses
 _registration = o3d.pipelines.registration
 
 

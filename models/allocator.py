@@ -3,10 +3,8 @@
 By default glibc serves every block above a dynamic threshold (128 KiB to start) with its own `mmap` and gives
 it back to the kernel when freed, and trims the heap's free top above 128 KiB. A forward pass of bspr allocates
 and frees dozens of tensors of 1-3 MB (the (1024, 12, 64) neighbourhood features), so each one is faulted in
-page by page, zeroed by the kernel, every time. Raising both thresholds keeps those pages in the heap: bspr
-at batch 1 on a KITTI 00 scan took 43.8 and 44.4 ms against 51.5 ms with glibc's defaults, ScanContext 7.7 and
-9.2 against 11.0 (`benchmarks/encode_speed.py --threads 2`, idle machine, the two settings in the same minutes,
-2026-12-24), with the same peak memory. The cost is that a process's resident memory stays at
+page by page, zeroed by the kernel, every time. Raising both thresholds keeps those pages in the heap,
+which makes encoding faster at the same peak memory (docs/encoders.md, "Speed"). The cost is that a process's resident memory stays at
 its peak instead of shrinking after a burst: `LIDARPLACE_KEEP_FREED_MEMORY=0` in the environment keeps glibc's
 defaults.
 """

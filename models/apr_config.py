@@ -5,13 +5,15 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
+from lidarplace.models.pose_common import PoseModelError
 from lidarplace.scans.sensors import get_sensor
 
 BACKBONES = ("pointnet++", "randla")
 
 
-class AprError(ValueError):
-    """A bad APR configuration or input; the message says what was expected."""
+class AprError(PoseModelError):
+    """A bad APR configuration or training setting (the APR's own); what any pose model may refuse is a
+    `PoseModelError`. The message says what was expected."""
 
 
 @dataclass(frozen=True)

@@ -10,15 +10,12 @@
   (BSPR-Net): local PCA shape features of each point's ball (linearity, planarity, scattering, verticality)
   with its height, then KNN neighbourhoods with a positional encoding of (p_i, p_j, p_i - p_j, |p_i - p_j|)
   and attention-weighted aggregation. Voxel features from a small sparse U-Net (`lidarplace.models.sparse`)
-  over the points' voxels, handed back to the points and added (SPVConv's point-voxel fusion); batch norm,
-  then NetVLAD. Without the batch norm (version 2) the point features shared one large component and the
-  NetVLAD output was the same for every scan.
+  over the points' voxels, handed back to the points and added (SPVConv's point-voxel fusion); batch norm
+  (so that the point features do not share one large component and NetVLAD tells scans apart), then NetVLAD.
 - Fusion (BSPR-Net eqs. 18-21): the BEV ring tokens and the sparse NetVLAD cluster tokens go through
   self-attention, then each branch attends to the other (bidirectional cross-attention, residual), the two
-  are flattened, concatenated and projected to `dim`; a linear skip from the BEV ring tokens is added (the
-  fused projection alone scored far below the BEV branch, docs/encoders.md), then batch norm and L2
-  normalisation (without the batch norm, the attention blocks' residual streams grew a component shared by
-  every scan, and the fused descriptor collapsed once the sparse branch carried something).
+  are flattened, concatenated and projected to `dim`; a linear skip from the BEV ring tokens is added (it keeps
+  the BEV branch's accuracy), then batch norm (against a component shared by every scan) and L2 normalisation.
 """
 
 from __future__ import annotations

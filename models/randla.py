@@ -1,4 +1,5 @@
-"""RandLALoc's point backbone (paper 001 in ../shared/papers, after RandLA-Net): the APR's other point branch.
+"""RandLALoc's point backbone ("Deep LiDAR Localization With Spatio-Temporal Constraints", its local
+feature aggregation, after RandLA-Net): the APR's other point branch.
 
 Each level runs a dilated residual block on every point of the level before and then keeps a random share of
 them:

@@ -143,8 +143,7 @@ class Databases:
 
     def _encode_threads(self) -> int:
         """torch threads of the next batch: one while a job encodes here, since a team of two beside a busy job
-        process waits on every parallel region for the other core (one bspr query 72.8-85.5 ms with two, 36.0-39.6
-        with one, 24-30 with two on the idle machine; docs/service.md)."""
+        process waits on every parallel region for the other core (docs/service.md, "Speed")."""
         return 1 if self.jobs_encoding() else self.settings.encode_threads
 
     def pose_model(self, name: str, database: PlaceDatabase):

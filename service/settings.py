@@ -32,14 +32,14 @@ class Settings(BaseSettings):
                                     "each (default: the cluster's CPUs).")
     demo: bool = Field(True, description="On first start (no DATA/databases yet), build the `demo` database.")
     search_threads: int = Field(1, ge=1, description="FAISS OpenMP threads; requests run in parallel threads "
-                                                   "already, and more OpenMP threads per search made it 10x "
-                                                   "slower on a busy 2-core machine (benchmarks/service.py).")
+                                                   "already, so more OpenMP threads per search only compete "
+                                                   "for the same cores (benchmarks/service.py).")
     encode_threads: int = Field(os.cpu_count() or 1, ge=1, description="torch threads of the one thread per "
                                 "encoder that encodes every query's scan (one while a job encodes on this "
                                 "machine); every other thread runs torch on one, so that OpenMP teams hold no "
                                 "more threads than the CPUs.")
-    encode_max_batch: int = Field(8, ge=1, description="Most query scans encoded in one forward pass (bspr on 2 "
-                                  "threads: 15.0-15.9 ms a scan at 8, 17.2-18.1 at 16; benchmarks/encode_speed.py "
+    encode_max_batch: int = Field(8, ge=1, description="Most query scans encoded in one forward pass; past 8, "
+                                  "bspr gains nothing a scan (docs/encoders.md, \"Speed\"; benchmarks/encode_speed.py "
                                   "--batch).")
     encode_max_queued: int = Field(64, ge=1, description="Query scans that may wait for an encoder; past them a "
                                    "query is answered 503 with Retry-After.")

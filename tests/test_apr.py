@@ -8,16 +8,14 @@ from conftest import TINY_APR
 
 from lidarplace.models.apr import (
     AprNet,
-    PoseNormalisation,
     batch_groups,
     head_spreads,
-    log_quaternion,
     prepare_inputs,
-    rotation_from_log_quaternion,
     sample_groups,
     spatial_labels,
 )
 from lidarplace.models.apr_config import PRESETS, AprConfig, AprError, preset
+from lidarplace.models.pose_common import PoseNormalisation, log_quaternion, rotation_from_log_quaternion
 from lidarplace.scans.preprocess import transform_points
 from lidarplace.scans.sensors import get_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence

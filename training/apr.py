@@ -54,21 +54,18 @@ from lidarplace.models.apr import (
     AprConfig,
     AprError,
     AprNet,
-    ConfidenceModel,
-    PoseNormalisation,
     PoseRegressor,
     answer_head,
     batch_groups,
     head_spreads,
     last_centres,
     network_poses,
-    place_descriptors,
-    place_encoder,
     project_range,
     range_cloud,
     sample_groups,
     sample_points,
 )
+from lidarplace.models.pose_common import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import crop_range, transform_points
 from lidarplace.scans.projections import range_image_pixels, range_image_size

@@ -11,8 +11,8 @@ import numpy as np
 import torch
 
 from lidarplace.files import write_atomic
-from lidarplace.models.apr import ConfidenceModel
 from lidarplace.models.apr_config import AprError
+from lidarplace.models.pose_common import ConfidenceModel
 
 
 def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LambdaLR:

@@ -39,8 +39,8 @@ from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
 from lidarplace.files import write_atomic
-from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.apr_config import AprError
+from lidarplace.models.pose_common import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
 from lidarplace.models.scene_coordinates import (
     ScanWindow,
     SceneCoordinateNet,
