@@ -43,8 +43,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lidarplace.models.apr import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder, rigid_fit
 from lidarplace.models.apr_config import AprError
+from lidarplace.models.pose_common import (
+    ConfidenceModel,
+    PoseNormalisation,
+    place_descriptors,
+    place_encoder,
+    rigid_fit,
+)
 from lidarplace.scans.projections import polar_cells
 from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
