@@ -3,8 +3,11 @@ needs no torch (`lidarplace.models.apr` holds the network; docs/pose.md the pres
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from typing import ClassVar
 
+from pydantic import Field, model_validator
+
+from lidarplace.config import Config
 from lidarplace.models.pose_common import PoseModelError
 from lidarplace.scans.sensors import get_sensor
 
@@ -16,63 +19,67 @@ class AprError(PoseModelError):
     `PoseModelError`. The message says what was expected."""
 
 
-@dataclass(frozen=True)
-class AprConfig:
-    points: int = 1024  # farthest-point sampled from the cloud voxelised at `sample_voxel`
-    sample_voxel: float = 0.3  # metres; 0 samples from every point (slow: 1 s for 1024 of 120k points)
-    point_scale: float = 80.0  # the PointNet++ sees metres / point_scale; radii are in those units
-    # (centres, ball radius, neighbours, MLP widths) per set-abstraction level; radius and neighbours None: the
-    # MLP runs on each point of the level before (as many centres as it has), its coordinates beside its features
-    set_abstraction: tuple = ((256, 0.025, 16, (32, 32, 64)), (64, 0.05, 16, (64, 64, 128)),
-                              (64, None, None, (128, 256)))
-    # "pointnet++" (APR-BiCA's, `set_abstraction`) or "randla" (RandLALoc's: random sampling, LocSE, attentive
-    # pooling, dilated residual blocks; `randla_levels` of (neighbours, width, decimation); `lidarplace.models.randla`)
-    point_backbone: str = "pointnet++"
-    randla_levels: tuple = ((16, 32, 4), (16, 128, 4))
-    feature_dim: int = 128
-    attention_heads: int = 4  # the transformer of eq. 1
-    cross_attention_heads: int = 4  # eqs. 4-7
-    range_height: int = 32
-    range_width: int = 256
-    range_channels: tuple = (16, 32, 64, 128)  # one ResNet stage each, stride 2
-    range_blocks: tuple = (1, 1, 1, 1)  # residual blocks per stage (ResNet34: 3, 4, 6, 3)
-    # the range image is projected from this many points drawn from the cropped cloud (0: all), at inference as
-    # in training, where a cached frame is re-projected after each augmentation
-    range_points: int = 16384
-    head_hidden: int = 128
-    head_dropout: float = 0.0
-    sensor: str = "hdl64"
-    max_range: float = 80.0
-    # a pretrained place feature, as APR-BiCA starts from a pre-trained ResNet34 (section 3.2): the descriptor of
-    # this encoder (bundled weights, frozen) enters the heads as a token; "" leaves it out (docs/pose.md)
-    place_encoder: str = "bspr"
-    place_dim: int = 256
-    # PELoc-style scene coordinates beside APR-BiCA's heads: a head on the fused point tokens regresses the world
-    # coordinates of their centres (dense supervision: one target per token, not one per scan), and the pose
-    # follows from them by RANSAC and a rigid fit; where on, the query's APR answer is that pose (docs/pose.md)
-    scene_coordinates: bool = False
-    # anchor classification: each head also picks one of `anchors` positions spread along the training trajectory
-    # (the trainer sets them, `TrainingConfig.anchor_spacing` apart) and regresses its offset from it; the
-    # translation is that anchor plus the offset (docs/pose.md); 0 regresses the translation directly, as the paper
-    anchors: int = 0
-    # STCLoc / RandLALoc spatial regularisation: each head also classifies the position into a grid of
-    # spatial_cells x spatial_cells over the normalised map and the yaw into yaw_bins, and those class
-    # probabilities gate its regression features; 0 turns it off
-    spatial_cells: int = 0
-    yaw_bins: int = 0
+class AprConfig(Config):
+    """The APR's sizes and options (`lidarplace config show train-pose-apr`, under `model`)."""
 
-    def __post_init__(self):
-        levels = []
-        for level in self.set_abstraction:
-            try:
-                centres, radius, neighbours, widths = level
-                levels.append((int(centres), None if radius is None else float(radius),
-                               None if neighbours is None else int(neighbours), tuple(int(w) for w in widths)))
-            except (TypeError, ValueError):
-                raise AprError(f"a set-abstraction level is (centres, radius, neighbours, widths), got {level}") \
-                    from None
+    error: ClassVar[type[Exception]] = AprError
+
+    points: int = Field(1024, description="points farthest-point sampled from the cloud voxelised at sample_voxel")
+    sample_voxel: float = Field(0.3, description="metres; 0 samples from every point (slow: 1 s for 1024 of 120k "
+                                                 "points)")
+    point_scale: float = Field(80.0, description="the PointNet++ sees metres / point_scale; radii are in those units")
+    set_abstraction: tuple[tuple[int, float | None, int | None, tuple[int, ...]], ...] = Field(
+        ((256, 0.025, 16, (32, 32, 64)), (64, 0.05, 16, (64, 64, 128)), (64, None, None, (128, 256))),
+        description="(centres, ball radius, neighbours, MLP widths) per set-abstraction level; radius and neighbours "
+                    "none: the MLP runs on each point of the level before (as many centres as it has), its "
+                    "coordinates beside its features")
+    point_backbone: str = Field("pointnet++", description="pointnet++ (APR-BiCA's, set_abstraction) or randla "
+                                                          "(RandLALoc's: random sampling, LocSE, attentive pooling, "
+                                                          "dilated residual blocks; randla_levels)")
+    randla_levels: tuple[tuple[int, int, int], ...] = Field(((16, 32, 4), (16, 128, 4)),
+                                                            description="(neighbours, width, decimation) per RandLA "
+                                                                        "level")
+    feature_dim: int = Field(128, description="width of the point and range tokens and of the fused features")
+    attention_heads: int = Field(4, description="heads of the transformer (APR-BiCA eq. 1)")
+    cross_attention_heads: int = Field(4, description="heads of the bidirectional cross-attention (eqs. 4-7)")
+    range_height: int = Field(32, description="rows of the range image")
+    range_width: int = Field(256, description="columns of the range image")
+    range_channels: tuple[int, ...] = Field((16, 32, 64, 128), description="channels of the range ResNet's stages, "
+                                                                           "one stride-2 stage each")
+    range_blocks: tuple[int, ...] = Field((1, 1, 1, 1), description="residual blocks per stage (ResNet34: 3, 4, 6, 3)")
+    range_points: int = Field(16384, description="the range image is projected from this many points drawn from the "
+                                                 "cropped cloud (0: all), at inference as in training, where a cached "
+                                                 "frame is re-projected after each augmentation")
+    head_hidden: int = Field(128, description="hidden width of the pose heads")
+    head_dropout: float = Field(0.0, description="dropout rate of the pose heads, in [0, 1)")
+    sensor: str = Field("hdl64", description="sensor profile of the scans (its range image and field of view)")
+    max_range: float = Field(80.0, description="metres: points farther away are cropped")
+    place_encoder: str = Field("bspr", description="a pretrained place feature, as APR-BiCA starts from a "
+                                                   "pre-trained ResNet34 (section 3.2): the descriptor of this "
+                                                   "encoder (bundled weights, frozen) enters the heads as a token; "
+                                                   "empty leaves it out (docs/pose.md)")
+    place_dim: int = Field(256, description="length of the place encoder's descriptor")
+    scene_coordinates: bool = Field(False, description="PELoc-style scene coordinates beside APR-BiCA's heads: a head "
+                                                       "on the fused point tokens regresses the world coordinates of "
+                                                       "their centres, and the pose follows from them by RANSAC and "
+                                                       "a rigid fit; where on, the query's APR answer is that pose "
+                                                       "(docs/pose.md)")
+    anchors: int = Field(0, description="anchor classification: each head also picks one of this many positions "
+                                        "spread along the training trajectory (the trainer sets them, "
+                                        "anchor_spacing apart) and regresses its offset from it; 0 regresses the "
+                                        "translation directly, as the paper")
+    spatial_cells: int = Field(0, description="STCLoc / RandLALoc spatial regularisation: each head also classifies "
+                                              "the position into a grid of spatial_cells x spatial_cells over the "
+                                              "normalised map (and the yaw into yaw_bins), and those class "
+                                              "probabilities gate its regression features; 0 turns it off")
+    yaw_bins: int = Field(0, description="yaw classes of the spatial regularisation (with spatial_cells; 0: off)")
+
+    @model_validator(mode="after")
+    def _check(self) -> AprConfig:
+        levels = self.set_abstraction
         previous = self.points
         for index, (centres, radius, neighbours, widths) in enumerate(levels):
+            level = levels[index]
             pointwise = radius is None
             if not widths or min(widths) < 1 or centres < 1 or (pointwise != (neighbours is None)) \
                     or (not pointwise and (radius <= 0 or neighbours < 1)):
@@ -87,11 +94,7 @@ class AprConfig:
             raise AprError("set_abstraction needs at least one level")
         if self.point_backbone not in BACKBONES:
             raise AprError(f"unknown point_backbone {self.point_backbone!r}; expected one of {', '.join(BACKBONES)}")
-        try:
-            randla = tuple((int(k), int(w), int(d)) for k, w, d in self.randla_levels)
-        except (TypeError, ValueError):
-            raise AprError(f"randla_levels are (neighbours, width, decimation) each, got {self.randla_levels}") \
-                from None
+        randla = self.randla_levels
         if not randla or min(min(level) for level in randla) < 1:
             raise AprError(f"randla_levels need at least one level of positive (neighbours, width, decimation), got "
                            f"{self.randla_levels}")
@@ -113,10 +116,7 @@ class AprConfig:
             raise AprError("point_scale and max_range must be positive, sample_voxel and range_points at least 0, "
                            "head_dropout in [0, 1)")
         get_sensor(self.sensor)  # an unknown profile is refused here, with the names it could be
-        object.__setattr__(self, "set_abstraction", tuple(levels))
-        object.__setattr__(self, "randla_levels", randla)
-        object.__setattr__(self, "range_channels", tuple(int(c) for c in self.range_channels))
-        object.__setattr__(self, "range_blocks", tuple(int(c) for c in self.range_blocks))
+        return self
 
     @property
     def point_levels(self) -> int:
@@ -124,7 +124,7 @@ class AprConfig:
         return len(self.randla_levels if self.point_backbone == "randla" else self.set_abstraction)
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        return self.model_dump()
 
 
 PRESETS = {
@@ -146,4 +146,4 @@ def preset(name: str, **fields) -> AprConfig:
     """A named preset with some fields replaced (e.g. the sensor)."""
     if name not in PRESETS:
         raise AprError(f"unknown APR preset {name!r}; expected one of {', '.join(PRESETS)}")
-    return replace(PRESETS[name], **fields)
+    return PRESETS[name].updated(**fields)

@@ -36,13 +36,16 @@ the map is needed at query time: the map is in the weights.
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from torch import nn
 
+from lidarplace.config import Config
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.pose_common import (
     ConfidenceModel,
@@ -58,35 +61,50 @@ from lidarplace.scans.sensors import get_sensor
 INNER_M = 6.0
 
 
-@dataclass(frozen=True)
-class ScrConfig:
-    sensor: str = "hdl64"
-    rings: int = 24
-    ring_m: float = 2.0  # 24 rings of 2 m: 48 m around the sensor
-    sectors: int = 96
-    grid: str = "polar"  # or "cartesian": square cells of cell_m over +-rings * ring_m (no rings, no sectors)
-    cell_m: float = 1.25
-    z_range: tuple = (-4.0, 12.0)  # metres in the sensor frame; points outside are left out
-    inner_m: float | None = None  # points nearer than this in the plane are left out; None: INNER_M for a
-    # spinning sensor (its own rings of ground returns), 0 for others
-    width: int = 48
-    dilations: tuple = (1, 1, 2, 4, 8, 1)
-    hidden: int = 256
-    place_encoder: str = "bspr"
-    place_dim: int = 256
-    place_width: int = 128
-    class_m: float = 8.0
-    classes: int = 0  # set from the map at training
-    min_points: int = 2  # a cell with fewer points gives no correspondence
-    inlier_m: float = 1.5
-    hypotheses: int = 512
-    candidates: int = 3  # world points per cell offered to RANSAC: the likeliest classes'
-    contrastive_dim: int = 0  # > 0: a projection of the cell features for KP-CL (training only)
+class ScrConfig(Config):
+    """The scene-coordinate model's grid, network and RANSAC (`lidarplace config show train-pose-scr`, under
+    `model`)."""
 
-    def __post_init__(self):
-        profile = get_sensor(self.sensor)
-        if self.inner_m is None:
-            object.__setattr__(self, "inner_m", INNER_M if profile.pattern == "spinning" else 0.0)
+    error: ClassVar[type[Exception]] = AprError
+
+    sensor: str = Field("hdl64", description="sensor profile of the scans")
+    rings: int = Field(24, description="rings of the polar grid (24 of 2 m: 48 m around the sensor)")
+    ring_m: float = Field(2.0, description="metres per ring")
+    sectors: int = Field(96, description="azimuth sectors of the polar grid")
+    grid: str = Field("polar", description="polar, or cartesian: square cells of cell_m over +-rings * ring_m "
+                                           "(no rings, no sectors)")
+    cell_m: float = Field(1.25, description="metres per cell of a cartesian grid")
+    z_range: tuple[float, float] = Field((-4.0, 12.0), description="metres in the sensor frame; points outside are "
+                                                                   "left out")
+    inner_m: float | None = Field(None, description="points nearer than this (m) in the plane are left out; none: "
+                                                    f"{INNER_M} for a spinning sensor (its own rings of ground "
+                                                    "returns), 0 for others")
+    width: int = Field(48, description="channels of the cell CNN")
+    dilations: tuple[int, ...] = Field((1, 1, 2, 4, 8, 1), description="dilation of each 3x3 convolution")
+    hidden: int = Field(256, description="hidden width of the cell head")
+    place_encoder: str = Field("bspr", description="frozen bundled encoder whose descriptor is the place token; "
+                                                   "empty: none")
+    place_dim: int = Field(256, description="length of the place encoder's descriptor")
+    place_width: int = Field(128, description="width of the place token's MLP")
+    class_m: float = Field(8.0, description="metres: side of a world cell, one class each")
+    classes: int = Field(0, description="world cells the head classifies; set from the map at training")
+    min_points: int = Field(2, description="a cell with fewer points gives no correspondence")
+    inlier_m: float = Field(1.5, description="metres: RANSAC's inlier distance")
+    hypotheses: int = Field(512, description="RANSAC hypotheses")
+    candidates: int = Field(3, description="world points per cell offered to RANSAC: the likeliest classes'")
+    contrastive_dim: int = Field(0, description="> 0: a projection of the cell features for KP-CL (training only)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _inner(cls, values: Any) -> Any:
+        if isinstance(values, dict) and values.get("inner_m") is None:
+            profile = get_sensor(values.get("sensor", cls.model_fields["sensor"].default))
+            values = {**values, "inner_m": INNER_M if profile.pattern == "spinning" else 0.0}
+        return values
+
+    @model_validator(mode="after")
+    def _check(self) -> ScrConfig:
+        get_sensor(self.sensor)
         if self.rings <= 0 or self.sectors <= 0 or not self.ring_m > 0 or not self.class_m > 0:
             raise AprError("rings, sectors, ring_m and class_m must be positive")
         if self.grid not in ("polar", "cartesian") or not self.cell_m > 0:
@@ -95,6 +113,7 @@ class ScrConfig:
             raise AprError(f"inner_m must be at least 0, got {self.inner_m}")
         if self.place_encoder and self.place_dim <= 0:
             raise AprError("a place encoder needs place_dim > 0")
+        return self
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -105,11 +124,11 @@ class ScrConfig:
         return side, side
 
     def as_dict(self) -> dict:
-        return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
+        return self.model_dump(mode="json")
 
     @classmethod
     def from_dict(cls, values: dict) -> ScrConfig:
-        return cls(**{key: tuple(value) if isinstance(value, list) else value for key, value in values.items()})
+        return cls.model_validate(values)
 
 
 def grid_cells(points: np.ndarray, config: ScrConfig) -> np.ndarray:

@@ -1,5 +1,4 @@
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -128,7 +127,7 @@ def test_presets_hold_the_papers_sizes():
         AprConfig(points=128, set_abstraction=((32, 0.1, 8, (8,)), (16, None, None, (8,))))
 
 
-TINY_RANDLA = replace(TINY, point_backbone="randla", randla_levels=((8, 16, 4), (8, 32, 4)))
+TINY_RANDLA = TINY.model_copy(update={"point_backbone": "randla", "randla_levels": ((8, 16, 4), (8, 32, 4))})
 
 
 def test_randla_groups_keep_a_random_share_with_each_points_nearest_and_do_not_move_with_the_sensor():

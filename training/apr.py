@@ -40,15 +40,18 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
+from pydantic import Field, model_validator
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 from scipy.spatial.transform import Rotation
 
+from lidarplace.config import Config
 from lidarplace.files import write_atomic
 from lidarplace.models.apr import (
     AprConfig,
@@ -76,11 +79,17 @@ WEIGHTS, META, STATE, PLOT = "model.safetensors", "apr.json", "train_state.pt", 
 CACHE_VERSION = 1
 
 
-@dataclass(frozen=True)
-class Augmentation:
-    translation: tuple = (3.0, 3.0, 1.0)  # metres, uniform in +-value per axis
-    rotation: tuple = (np.radians(3.0), np.radians(3.0), np.radians(20.0))  # roll, pitch, yaw: +-value
-    reversal: float = 0.2  # probability of an added half turn of yaw
+class Augmentation(Config):
+    """SSDA: a random sensor motion, with the matching pose."""
+
+    error: ClassVar[type[Exception]] = AprError
+
+    translation: tuple[float, float, float] = Field((3.0, 3.0, 1.0), description="metres, uniform in +-value per "
+                                                                                 "axis")
+    rotation: tuple[float, float, float] = Field(
+        (float(np.radians(3.0)), float(np.radians(3.0)), float(np.radians(20.0))),
+        description="radians of roll, pitch and yaw, each uniform in +-value")
+    reversal: float = Field(0.2, description="probability of an added half turn of yaw")
 
 
 def augmentation_transform(rng: np.random.Generator, augmentation: Augmentation) -> np.ndarray:
@@ -112,38 +121,49 @@ def lateral_view(points: np.ndarray, pose: np.ndarray, offset: float, sensor: st
     return moved[np.flatnonzero(inside)[first]], moved_pose
 
 
-@dataclass(frozen=True)
-class TrainingConfig:
-    epochs: int = 80
-    batch_size: int = 16
-    learning_rate: float = 3e-4  # the peak of the cosine schedule
-    weight_decay: float = 0.0
-    seed: int = 0
-    augment: bool = True
-    lti_offsets: tuple = (-2.0, -1.0, 1.0, 2.0)  # metres; () turns LTI off
-    lti_probability: float = 0.5
-    # PELoc's RFT: each epoch leaves out one random run of this share of every trajectory's frames, so the
-    # model cannot lean on the trajectory being continuous (PELoc uses 0.05); off by default, since at 0.05 it
-    # made the pose benchmark's APR worse (docs/pose.md)
-    rft_ratio: float = 0.0
-    max_minutes: float = 0.0  # stop after the first epoch that ends past this wall time (0: no limit)
-    anchor_spacing: float = 5.0  # metres between the anchors of the heads' anchor classification (0: none)
-    # steps of `place_batch` cached place descriptors (no point or range branch: 35 ms each on one loaded core) that
-    # train the place pathway and the heads before the first epoch: the place descriptor alone tells the anchor
-    # (docs/pose.md), and the full network would need tens of epochs to learn that from its batches of 16
-    place_warmup_steps: int = 3000
-    place_batch: int = 64
-    device: str = "cpu"
-    model: AprConfig = AprConfig()
-    augmentation: Augmentation = Augmentation()
+class TrainingConfig(Config):
+    """An APR training run (`lidarplace train-pose --method apr`; `lidarplace config show train-pose-apr`)."""
 
-    def check(self) -> None:
+    error: ClassVar[type[Exception]] = AprError
+
+    epochs: int = Field(80, description="passes over the training views (a resumed run continues up to this number)")
+    batch_size: int = Field(16, description="scans per step")
+    learning_rate: float = Field(3e-4, description="the peak of the cosine schedule")
+    weight_decay: float = Field(0.0, description="Adam weight decay (APR-BiCA: 5e-4)")
+    seed: int = Field(0, description="seed of the augmentation, the batches and the initial weights")
+    augment: bool = Field(True, description="SSDA augmentation: virtual sensor motion with the matching pose")
+    lti_offsets: tuple[float, ...] = Field((-2.0, -1.0, 1.0, 2.0), description="metres: lateral views (LTI) of "
+                                                                               "each frame; [] turns LTI off")
+    lti_probability: float = Field(0.5, description="probability that a step draws a lateral view")
+    rft_ratio: float = Field(0.0, description="PELoc's RFT: each epoch leaves out one random run of this share of "
+                                              "every trajectory's frames, so the model cannot lean on the "
+                                              "trajectory being continuous (PELoc: 0.05); off by default, since at "
+                                              "0.05 it made the pose benchmark's APR worse (docs/pose.md)")
+    max_minutes: float = Field(0.0, description="stop after the first epoch that ends past this wall time "
+                                                "(0: no limit)")
+    anchor_spacing: float = Field(5.0, description="metres between the anchors of the heads' anchor "
+                                                   "classification (0: none)")
+    place_warmup_steps: int = Field(3000, description="steps of place_batch cached place descriptors (no point or "
+                                                      "range branch: 35 ms each on one loaded core) that train the "
+                                                      "place pathway and the heads before the first epoch: the "
+                                                      "place descriptor alone tells the anchor (docs/pose.md)")
+    place_batch: int = Field(64, description="descriptors per place warm-up step")
+    device: str = Field("cpu", description="torch device: cpu or cuda (cuda:N)")
+    model: AprConfig = Field(AprConfig(), description="the APR's sizes and options")
+    augmentation: Augmentation = Field(Augmentation(), description="SSDA's random sensor motion")
+
+    @model_validator(mode="after")
+    def _check(self) -> TrainingConfig:
         if self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.weight_decay < 0:
             raise AprError("epochs, batch size and learning rate must be positive, weight decay at least 0")
         if not 0 <= self.rft_ratio < 1:
             raise AprError(f"rft_ratio must be in [0, 1), got {self.rft_ratio}")
         if not 0 <= self.lti_probability <= 1 or self.max_minutes < 0 or self.anchor_spacing < 0:
             raise AprError("lti_probability must be in [0, 1], max_minutes and anchor_spacing at least 0")
+        return self
+
+    def check(self) -> None:
+        """What only this machine can say: whether the device is there."""
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise AprError(f"device {self.device!r}: this torch build sees no CUDA device; use --device cpu")
 
@@ -406,10 +426,10 @@ def plot_validation(history: list[dict], path: Path,
 
 
 def _record(config: TrainingConfig) -> dict:
-    record = asdict(config)
+    record = config.model_dump(mode="json")
     for budget in ("epochs", "max_minutes", "device"):  # a resumed run may change these
         record.pop(budget)
-    return json.loads(json.dumps(record))
+    return record
 
 
 def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.PathLike,
@@ -437,7 +457,7 @@ def train_pose_model(sequence_paths: list[str | os.PathLike], out: str | os.Path
     normalisation = PoseNormalisation.of(map_poses)
     anchors = trajectory_anchors(map_poses[:, :3, 3], config.anchor_spacing) if config.anchor_spacing else None
     if anchors is not None:
-        model = replace(model, anchors=len(anchors))
+        model = model.model_copy(update={"anchors": len(anchors)})
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     net = AprNet(model)

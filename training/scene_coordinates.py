@@ -31,13 +31,16 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
+from lidarplace.config import Config
 from lidarplace.files import write_atomic
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.pose_common import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
@@ -66,29 +69,39 @@ FORMAT = "lidarplace-scr/1"
 CACHE_VERSION = 2  # 2: views drawn by training.apr.augmentation_transform
 
 
-@dataclass(frozen=True)
-class ScrTrainingConfig:
-    epochs: int = 14
-    batch_size: int = 16
-    learning_rate: float = 1e-3  # the peak of the cosine schedule
-    weight_decay: float = 1e-4
-    seed: int = 0
-    views: int = 8  # virtual sensors per training frame
-    translation: float = 4.0  # metres, uniform in +-value on x and y
-    lift: float = 0.1  # metres, uniform in +-value on z
-    tilt_deg: float = 2.0  # roll and pitch, uniform in +-value
-    dropout: float = 0.3  # each view drops a uniform share in [0, dropout] of its points
-    cells_per_scan: int = 256
-    offset_weight: float = 5.0
-    contrastive_weight: float = 0.0  # PELoc's KP-CL (eq. 8 weighs it 2); needs model.contrastive_dim > 0
-    contrastive_temperature: float = 0.15
-    max_minutes: float = 0.0  # stop after the first epoch that ends past this wall time (0: no limit)
-    device: str = "cpu"
-    window_scans: int = 5  # >= 2: also fit a window of that many scans (`ScanWindow`) after training; 0: none
-    window_spacing_m: float = 15.0
-    model: ScrConfig = ScrConfig()
+class ScrTrainingConfig(Config):
+    """A scene-coordinate training run (`lidarplace train-pose`; `lidarplace config show train-pose-scr`)."""
 
-    def check(self) -> None:
+    error: ClassVar[type[Exception]] = AprError
+
+    epochs: int = Field(14, description="passes over the training views (a resumed run continues up to this number)")
+    batch_size: int = Field(16, description="scans per step, at least 2")
+    learning_rate: float = Field(1e-3, description="the peak of the cosine schedule")
+    weight_decay: float = Field(1e-4, description="AdamW weight decay")
+    seed: int = Field(0, description="seed of the views, the batches and the initial weights")
+    views: int = Field(8, description="virtual sensors per training frame")
+    translation: float = Field(4.0, description="metres: a view moves uniformly in +-value on x and y")
+    lift: float = Field(0.1, description="metres: a view moves uniformly in +-value on z")
+    tilt_deg: float = Field(2.0, description="degrees: a view's roll and pitch, uniform in +-value")
+    dropout: float = Field(0.3, description="each view drops a uniform share in [0, dropout] of its points")
+    cells_per_scan: int = Field(256, description="cells of each scan in the loss")
+    offset_weight: float = Field(5.0, description="weight of the L1 of the offset and height beside the "
+                                                  "cross-entropy of the world cell")
+    contrastive_weight: float = Field(0.0, description="weight of PELoc's KP-CL (eq. 8 weighs it 2; 0: off); "
+                                                       "needs model.contrastive_dim > 0, which `lidarplace "
+                                                       "train-pose` sets to KP_CL_DIM where it is not given")
+    contrastive_temperature: float = Field(0.15, description="temperature of KP-CL")
+    max_minutes: float = Field(0.0, description="stop after the first epoch that ends past this wall time "
+                                                "(0: no limit)")
+    device: str = Field("cpu", description="torch device: cpu or cuda (cuda:N)")
+    window_scans: int = Field(5, description=">= 2: also fit a window of that many scans of a drive (the query "
+                                             "and earlier ones, with their odometry; `ScanWindow`) on the "
+                                             "validation session after training; 0: none (docs/pose.md)")
+    window_spacing_m: float = Field(15.0, description="metres of path between a window's scans")
+    model: ScrConfig = Field(ScrConfig(), description="the model's grid, network and RANSAC")
+
+    @model_validator(mode="after")
+    def _check(self) -> ScrTrainingConfig:
         if self.epochs < 1 or self.batch_size < 2 or not self.learning_rate > 0 or self.weight_decay < 0:
             raise AprError("epochs must be positive, the batch at least 2, the learning rate positive and the "
                            "weight decay at least 0")
@@ -98,10 +111,14 @@ class ScrTrainingConfig:
                            "dropout in [0, 1)")
         if self.max_minutes < 0:
             raise AprError("max_minutes must be at least 0")
-        if self.window_scans:
-            ScanWindow(self.window_scans, self.window_spacing_m)
         if self.contrastive_weight < 0 or (self.contrastive_weight > 0) != (self.model.contrastive_dim > 0):
             raise AprError("KP-CL needs both contrastive_weight > 0 and model.contrastive_dim > 0 (or neither)")
+        return self
+
+    def check(self) -> None:
+        """What only this machine can say (the device), and the window (whose errors are the window's own)."""
+        if self.window_scans:
+            ScanWindow(self.window_scans, self.window_spacing_m)
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise AprError(f"device {self.device!r}: this torch build sees no CUDA device; use --device cpu")
 
@@ -195,7 +212,7 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
 
 
 def _record(config: ScrTrainingConfig) -> dict:
-    record = json.loads(json.dumps(asdict(config)))
+    record = config.model_dump(mode="json")
     # a resumed run may change these; the window is fitted after training
     for budget in ("epochs", "max_minutes", "device", "window_scans", "window_spacing_m"):
         record.pop(budget)
@@ -259,7 +276,7 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
     checked = prepare(validation, False) if validation is not None else None
     occupied = views.counts >= config.model.min_points
     classes = WorldCells.of(views.world[occupied][:, :2].astype(np.float64), config.model.class_m)
-    model = replace(config.model, classes=len(classes.keys))
+    model = config.model.model_copy(update={"classes": len(classes.keys)})
     normalisation = PoseNormalisation.of(views.poses)  # the box of the views' poses: for refusing another map
     labels, offsets = _labels(views, classes, model)
     torch.manual_seed(config.seed)
