@@ -33,7 +33,7 @@ class Config(BaseModel):
 
     error: ClassVar[type[Exception] | None] = None
     # the message for unknown keys: {keys} (the unknown ones), {fields} (the model's), {name} (the model's name)
-    unknown: ClassVar[str] = "unknown {name} field(s) {keys}; expected some of {fields}"
+    unknown: ClassVar[str] = "unknown field(s) {keys}; expected fields of {name}: {fields}"
 
     def __init__(self, /, **values: Any) -> None:
         if type(self).error is None:
