@@ -4,9 +4,9 @@ By default glibc serves every block above a dynamic threshold (128 KiB to start)
 it back to the kernel when freed, and trims the heap's free top above 128 KiB. A forward pass of bspr allocates
 and frees dozens of tensors of 1-3 MB (the (1024, 12, 64) neighbourhood features), so each one is faulted in
 page by page, zeroed by the kernel, every time. Raising both thresholds keeps those pages in the heap,
-which makes encoding faster at the same peak memory (docs/encoders.md, "Speed"). The cost is that a process's resident memory stays at
-its peak instead of shrinking after a burst: `LIDARPLACE_KEEP_FREED_MEMORY=0` in the environment keeps glibc's
-defaults.
+which makes encoding faster at the same peak memory (docs/encoders.md, "Speed"). The cost is that a process's
+resident memory stays at its peak instead of shrinking after a burst: `LIDARPLACE_KEEP_FREED_MEMORY=0` in the
+environment keeps glibc's defaults.
 """
 
 from __future__ import annotations

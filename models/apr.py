@@ -1,5 +1,6 @@
-"""APR: absolute pose regression from one LiDAR scan, after APR-BiCA ("APR-BiCA: LiDAR-based absolute pose regression with bidirectional
-cross attention and gating unit", section III: point and range-image branches fused by bidirectional cross-attention and a gating unit).
+"""APR: absolute pose regression from one LiDAR scan, after APR-BiCA ("APR-BiCA: LiDAR-based absolute pose
+regression with bidirectional cross attention and gating unit", section III: point and range-image branches fused
+by bidirectional cross-attention and a gating unit).
 
 - point branch: PointNet++ set abstraction (farthest-point sampling, ball query, shared MLP, max-pool per
   group; a last level without a radius applies its MLP to each point of the level before, as Table 2's SA3),

@@ -1,6 +1,5 @@
-"""Scene-coordinate pose regression: the map-free pose path of PELoc ("Unleashing the Power of Data Generation in One-Pass Outdoor
-LiDAR Localization", section 3.4), on a polar
-bird's-eye view so that it trains on two CPU cores.
+"""Scene-coordinate pose regression: the map-free pose path of PELoc ("Unleashing the Power of Data Generation
+in One-Pass Outdoor LiDAR Localization", section 3.4), on a polar bird's-eye view so that it trains on two CPU cores.
 
 A network predicts, for every occupied cell of the scan's polar BEV grid, where in the world the points of that
 cell are; the pose follows from those correspondences (sensor-frame cell centroid -> predicted world point) by

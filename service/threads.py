@@ -15,8 +15,8 @@ Three settings make that so:
 - on each encoding thread, libgomp's `omp_set_num_threads`, which is per thread, where torch's
   `set_num_threads` would also change the count every other thread takes at its first parallel work.
 Job workers are processes of their own: they get the environment the service had before it set the default,
-with OMP_WAIT_POLICY=PASSIVE. libgomp's spin between parallel regions is left at its default: a short one makes every parallel region
-after a pause wake a sleeping thread, which slows the next query (docs/service.md, "Speed").
+with OMP_WAIT_POLICY=PASSIVE. libgomp's spin between parallel regions is left at its default: a short one makes
+every parallel region after a pause wake a sleeping thread, which slows the next query (docs/service.md, "Speed").
 """
 
 from __future__ import annotations
