@@ -20,13 +20,15 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import Field
 from torch import nn
 
+from lidarplace.config import Config
 from lidarplace.models.encoder import EncoderError, Reranked, wrap_angle
 from lidarplace.models.layers import (
     AttentionBlock,
@@ -38,15 +40,46 @@ from lidarplace.models.layers import (
     mlp,
     voxel_point_features,
 )
-from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
+from lidarplace.models.learned import LearnedEncoder, Preprocess
 from lidarplace.scans.preprocess import farthest_point_sample
 from lidarplace.scans.projections import in_view, polar_image
 
-BSPR_PREPROCESS = {**PREPROCESS_DEFAULTS, "max_range": 80.0, "points": 1024, "neighbours": 12, "rings": 32,
-                   "sectors": 96, "polar_range": 80.0, "height_offset": 2.0}
-BSPR_DEFAULTS = {"dim": 256, "bev_width": 64, "bev_rings": 16, "frequencies": 8, "match_channels": 4,
-                 "point_width": 64, "clusters": 8, "ball_radius": 1.5, "conv_voxel": 1.0, "voxel_width": 32,
-                 "heads": 4}
+
+class BsprPreprocess(Preprocess):
+    """bspr's preprocessing: the shared steps, the sparse branch's neighbourhoods and the polar BEV image."""
+
+    max_range: float = Field(80.0, description="metres: farther points are left out")
+    points: int = Field(1024, description="points the sparse branch samples (a view option: any checkpoint takes "
+                                          "another number, docs/encoders.md)")
+    neighbours: int = Field(12, description="KNN neighbours of each sampled point (LPFE)")
+    rings: int = Field(32, description="rings of the polar BEV image")
+    sectors: int = Field(96, description="azimuth sectors of the polar BEV image (across the field of view)")
+    polar_range: float = Field(80.0, description="metres covered by the polar BEV image's rings")
+    height_offset: float = Field(2.0, description="metres added to the heights of the BEV image (the mounting "
+                                                  "height)")
+
+
+class BsprNetwork(Config):
+    """bspr's architecture options (the config's `network`)."""
+
+    error: ClassVar[type[Exception]] = EncoderError
+    unknown: ClassVar[str] = "unknown bspr option(s) {keys}; expected some of {fields}"
+
+    dim: int = Field(256, description="length of the descriptor")
+    bev_width: int = Field(64, description="channels of the BEV branch's CNN")
+    bev_rings: int = Field(16, description="ring tokens of the BEV branch (the CNN's rings after its strides)")
+    frequencies: int = Field(8, description="FFT magnitudes along the azimuth pooled per ring token")
+    match_channels: int = Field(4, description="channels of the match map (the payload that re-ranking compares)")
+    point_width: int = Field(64, description="width of the sparse branch's point features")
+    clusters: int = Field(8, description="NetVLAD clusters of the sparse branch")
+    ball_radius: float = Field(1.5, description="metres: ball of the local PCA shape features (LPFE)")
+    conv_voxel: float = Field(1.0, description="metres: voxel of the sparse U-Net")
+    voxel_width: int = Field(32, description="channels of the sparse U-Net")
+    heads: int = Field(4, description="attention heads of the fusion")
+
+
+BSPR_PREPROCESS = BsprPreprocess().model_dump(mode="json")
+BSPR_DEFAULTS = BsprNetwork().model_dump(mode="json")
 
 
 class CircularConv(nn.Module):
@@ -175,8 +208,8 @@ class BSPRNet(nn.Module):
 class BSPR(LearnedEncoder):
     name = "bspr"
     version = "3"
-    network_defaults = BSPR_DEFAULTS
-    preprocess_defaults = BSPR_PREPROCESS
+    network_config = BsprNetwork
+    preprocess_config = BsprPreprocess
 
     view_options = ("fov_deg", "points")
 

@@ -23,12 +23,14 @@ import copy
 from abc import abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
+from pydantic import Field
 from torch import nn
 
+from lidarplace.config import Config
 from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.checkpoint import Checkpoint, load_checkpoint
 from lidarplace.models.encoder import Description, Encoder, EncoderError, check_points
@@ -36,15 +38,32 @@ from lidarplace.scans.preprocess import voxel_downsample
 
 BUNDLED = Path(__file__).resolve().parent / "weights"
 
-PREPROCESS_DEFAULTS = {"min_range": 1.0, "max_range": 60.0, "presample": 32768, "voxel_size": 0.5,
-                       "max_voxels": 8192, "points": 2048, "seed": 0}
+
+class Preprocess(Config):
+    """Steps 1-3 of the preprocessing (and the point budget of step 4): an encoder config's `preprocess`."""
+
+    error: ClassVar[type[Exception]] = EncoderError
+    unknown: ClassVar[str] = "unknown preprocess option(s) {keys}; expected some of {fields}"
+
+    min_range: float = Field(1.0, description="metres: nearer points are left out")
+    max_range: float = Field(60.0, description="metres: farther points are left out")
+    presample: int = Field(32768, description="at most this many points are drawn at random (seeded) before the "
+                                              "voxel downsampling, which bounds its cost on dense scans")
+    voxel_size: float = Field(0.5, description="metres: the voxel of the downsampling (near and far, 16 or 128 "
+                                               "beams, give similar densities)")
+    max_voxels: int = Field(8192, description="at most this many voxel means are kept: the prepared cloud")
+    points: int = Field(2048, description="points the network samples from the prepared cloud")
+    seed: int = Field(0, description="seed of the random draws and of the initial weights")
 
 
-def merged(defaults: dict[str, Any], overrides: dict[str, Any], what: str) -> dict[str, Any]:
-    unknown = sorted(set(overrides) - set(defaults))
-    if unknown:
-        raise EncoderError(f"unknown {what} option(s) {', '.join(unknown)}; expected some of {', '.join(defaults)}")
-    return {**defaults, **overrides}
+PREPROCESS_DEFAULTS = Preprocess().model_dump(mode="json")
+
+
+def with_defaults(model: type[Config], options: dict[str, Any]) -> dict[str, Any]:
+    """`model`'s defaults with `options`, which it checks (an unknown one is refused, as `model.error`); the
+    values stay as given, since a database's identity hashes them (1 and 1.0 hash apart)."""
+    model(**options)
+    return {**model().model_dump(mode="json"), **options}
 
 
 def prepare_cloud(points: np.ndarray, preprocess: dict[str, Any]) -> np.ndarray:
@@ -71,8 +90,8 @@ def prepare_cloud(points: np.ndarray, preprocess: dict[str, Any]) -> np.ndarray:
 class LearnedEncoder(Encoder):
     """A torch network behind the Encoder interface. Subclasses name the network and its defaults."""
 
-    network_defaults: dict[str, Any]
-    preprocess_defaults: dict[str, Any] = PREPROCESS_DEFAULTS
+    network_config: type[Config]  # the network's options (the config's `network`)
+    preprocess_config: type[Config] = Preprocess
     view_options: tuple[str, ...] = ()  # preprocess options that any checkpoint of this encoder takes as given
 
     def __init__(self, checkpoint: str | Path | None = None, weights: str | None = None, device: str = "cpu",
@@ -95,8 +114,8 @@ class LearnedEncoder(Encoder):
                                    "train a new one instead"
                                    + (f" (it takes {', '.join(self.view_options)})" if self.view_options else ""))
         else:
-            config = {"preprocess": merged(self.preprocess_defaults, preprocess, "preprocess"),
-                      "network": merged(self.network_defaults, options, self.name), "weights": "random"}
+            config = {"preprocess": with_defaults(self.preprocess_config, preprocess),
+                      "network": with_defaults(self.network_config, options), "weights": "random"}
         config["preprocess"] = self.with_view(config["preprocess"], view)
         super().__init__(config, None if loaded is None else loaded.weights)
         self.preprocess = config["preprocess"]
@@ -127,7 +146,8 @@ class LearnedEncoder(Encoder):
                            f"checkpoint=FOLDER (from `lidarplace train`) or weights='random' for an untrained model")
 
     def _check_config_keys(self, config: dict[str, Any], source: str | Path) -> None:
-        for part, defaults in (("network", self.network_defaults), ("preprocess", self.preprocess_defaults)):
+        for part, model in (("network", self.network_config), ("preprocess", self.preprocess_config)):
+            defaults = model.model_fields
             missing = sorted(set(defaults) - set(config[part]))
             unknown = sorted(set(config[part]) - set(defaults) - set(self.view_options))
             if missing or unknown:

@@ -34,21 +34,50 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import Field
 from torch import nn
 
+from lidarplace.config import Config
 from lidarplace.models.encoder import Description, EncoderError
 from lidarplace.models.layers import AttentionBlock, GeM, SparseUNet, mlp, voxel_point_features
-from lidarplace.models.learned import PREPROCESS_DEFAULTS, LearnedEncoder
+from lidarplace.models.learned import LearnedEncoder, Preprocess
 from lidarplace.scans.preprocess import farthest_point_sample
 
-LOGPR_DEFAULTS = {"dim": 256, "width": 64, "layers": 2, "heads": 4, "conv_voxel": 1.0, "voxel_width": 32,
-                  "sectors": 128, "whole_cloud": True, "camera": False,
-                  "image_size": [128, 384], "image_width": 16}
+
+class LogprPreprocess(Preprocess):
+    """logpr's preprocessing: the shared steps with a budget of 1024 sampled points."""
+
+    points: int = Field(1024, description="points the PointNet and the transformer see, by farthest-point sampling")
+
+
+class LogprNetwork(Config):
+    """logpr's architecture options (the config's `network`)."""
+
+    error: ClassVar[type[Exception]] = EncoderError
+    unknown: ClassVar[str] = "unknown logpr option(s) {keys}; expected some of {fields}"
+
+    dim: int = Field(256, description="length of the descriptor")
+    width: int = Field(64, description="width of the point and voxel features and of the transformer")
+    layers: int = Field(2, description="self-attention layers over the points")
+    heads: int = Field(4, description="attention heads")
+    conv_voxel: float = Field(1.0, description="metres: voxel of the sparse U-Net")
+    voxel_width: int = Field(32, description="channels of the sparse U-Net")
+    # int | float: the network says what a sector count must be (even), for 1.5 as for 127
+    sectors: int | float = Field(128, description="azimuth sectors of the cylindrical voxels (even: the U-Net "
+                                                  "halves them); 0: Cartesian voxels and xyz (version 3)")
+    whole_cloud: bool = Field(True, description="the U-Net sees the whole prepared cloud, not only the sampled "
+                                                "points (version 5)")
+    camera: bool = Field(False, description="a camera branch fused by cross-attention (encode with images)")
+    image_size: tuple[int, int] = Field((128, 384), description="(height, width) the camera image is resized to")
+    image_width: int = Field(16, description="channels of the camera branch's first stage")
+
+
+LOGPR_DEFAULTS = LogprNetwork().model_dump(mode="json")
 
 
 class BasicBlock(nn.Module):
@@ -164,8 +193,8 @@ class LoGPRNet(nn.Module):
 class LoGPR(LearnedEncoder):
     name = "logpr"
     version = "5"
-    network_defaults = LOGPR_DEFAULTS
-    preprocess_defaults = {**PREPROCESS_DEFAULTS, "points": 1024}
+    network_config = LogprNetwork
+    preprocess_config = LogprPreprocess
 
     def build_network(self, network: dict[str, Any]) -> nn.Module:
         return LoGPRNet(**network)

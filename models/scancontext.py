@@ -26,8 +26,12 @@ is left out of the config (the identity of databases built before it stays the s
 
 from __future__ import annotations
 
-import numpy as np
+from typing import Any, ClassVar
 
+import numpy as np
+from pydantic import Field, model_validator
+
+from lidarplace.config import Config
 from lidarplace.models.encoder import (
     Description,
     Encoder,
@@ -39,38 +43,49 @@ from lidarplace.models.encoder import (
 )
 
 
+class ScanContextConfig(Config):
+    """ScanContext's options (the reference's values by default)."""
+
+    error: ClassVar[type[Exception]] = EncoderError
+    unknown: ClassVar[str] = ("bad options for encoder 'scancontext': unknown option(s) {keys}; expected some of "
+                              "{fields}")
+
+    rings: int = Field(20, description="rings of the matrix, over max_range")
+    sectors: int = Field(60, description="azimuth sectors of the matrix (across the field of view)")
+    max_range: float = Field(80.0, description="metres: farther points are left out")
+    mounting_height: float = Field(2.0, description="metres added to every z (the reference's LIDAR_HEIGHT)")
+    search_ratio: float = Field(0.1, description="share of the sectors searched around the sector-key shift, in "
+                                                 "[0, 1]")
+    fov_deg: float = Field(360.0, description="degrees of azimuth the sensor sees ahead (+x), e.g. 70.4 for a Livox "
+                                              "Avia; left out of the config (and its hash) at 360")
+
+    @model_validator(mode="after")
+    def _check(self) -> ScanContextConfig:
+        if self.rings < 1 or self.sectors < 1:
+            raise EncoderError(f"rings and sectors must be positive integers, got {self.rings} and {self.sectors}")
+        if not self.max_range > 0:
+            raise EncoderError(f"max_range must be positive metres, got {self.max_range}")
+        if not 0 <= self.search_ratio <= 1:
+            raise EncoderError(f"search_ratio must be in [0, 1], got {self.search_ratio}")
+        if not 0 < self.fov_deg <= 360:
+            raise EncoderError(f"fov_deg must be in (0, 360] degrees of azimuth, got {self.fov_deg}")
+        return self
+
+
 class ScanContext(Encoder):
     name = "scancontext"
     version = "1"
 
-    def __init__(
-        self,
-        rings: int = 20,
-        sectors: int = 60,
-        max_range: float = 80.0,
-        mounting_height: float = 2.0,
-        search_ratio: float = 0.1,
-        fov_deg: float = 360.0,
-    ):
-        if int(rings) != rings or rings < 1 or int(sectors) != sectors or sectors < 1:
-            raise EncoderError(f"rings and sectors must be positive integers, got {rings} and {sectors}")
-        if not max_range > 0:
-            raise EncoderError(f"max_range must be positive metres, got {max_range}")
-        if not 0 <= search_ratio <= 1:
-            raise EncoderError(f"search_ratio must be in [0, 1], got {search_ratio}")
-        if not 0 < fov_deg <= 360:
-            raise EncoderError(f"fov_deg must be in (0, 360] degrees of azimuth, got {fov_deg}")
-        super().__init__(
-            {"rings": int(rings), "sectors": int(sectors), "max_range": float(max_range),
-             "mounting_height": float(mounting_height), "search_ratio": float(search_ratio),
-             **({"fov_deg": float(fov_deg)} if fov_deg < 360 else {})}
-        )
-        self.fov_deg = float(fov_deg)
-        self.rings = int(rings)
-        self.sectors = int(sectors)
-        self.max_range = float(max_range)
-        self.mounting_height = float(mounting_height)
-        self.search_radius = int(round(0.5 * search_ratio * self.sectors))
+    def __init__(self, **options: Any):
+        """`options`: fields of `ScanContextConfig`."""
+        options = ScanContextConfig(**options)
+        super().__init__(options.model_dump(exclude={"fov_deg"} if options.fov_deg >= 360 else set()))
+        self.fov_deg = options.fov_deg
+        self.rings = options.rings
+        self.sectors = options.sectors
+        self.max_range = options.max_range
+        self.mounting_height = options.mounting_height
+        self.search_radius = int(round(0.5 * options.search_ratio * self.sectors))
         # _shift_columns[s, k] = k - s (mod sectors): matrix[..., _shift_columns[s]] is the matrix shifted by s
         columns = np.arange(self.sectors)
         self._shift_columns = (columns[None, :] - columns[:, None]) % self.sectors
