@@ -36,7 +36,8 @@ import numpy as np
 import torch
 
 from lidarplace.localisation.odometry import lidar_odometry
-from lidarplace.models.apr_config import AprConfig, AprError, preset
+from lidarplace.models.apr_config import AprConfig, preset
+from lidarplace.models.pose_common import PoseModelError
 from lidarplace.models.scene_coordinates import KP_CL_DIM, ScrConfig, window_frames
 from lidarplace.scans.poses import pose_errors, travelled
 from lidarplace.scans.sensor_inference import infer_sensor
@@ -260,7 +261,7 @@ def config_overrides(name: str, build):
             raise argparse.ArgumentTypeError(f"expected a JSON object of {name} fields, got {text!r}")
         try:
             build(values)
-        except (TypeError, AprError) as error:
+        except (TypeError, PoseModelError) as error:
             raise argparse.ArgumentTypeError(f"{error}; expected fields of {name}") from None
         return values
 

@@ -24,10 +24,10 @@ def _pose_errors() -> tuple[type[Exception], ...]:
     from lidarplace.index.errors import DatabaseError
     from lidarplace.localisation.calibrate import CalibrationError
     from lidarplace.localisation.verify import VerificationError
-    from lidarplace.models.apr_config import AprError
     from lidarplace.models.encoder import EncoderError
+    from lidarplace.models.pose_common import PoseModelError
 
-    return AprError, DatabaseError, EncoderError, CalibrationError, VerificationError, *INPUT_ERRORS
+    return PoseModelError, DatabaseError, EncoderError, CalibrationError, VerificationError, *INPUT_ERRORS
 
 
 @contextmanager

@@ -40,9 +40,10 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
-from lidarplace.models.apr_config import AprConfig, AprError
+from lidarplace.models.apr_config import AprConfig
 from lidarplace.models.pose_common import (
     ConfidenceModel,
+    PoseModelError,
     PoseNormalisation,
     place_descriptors,
     place_encoder,
@@ -81,11 +82,11 @@ def cropped_cloud(points: np.ndarray, config: AprConfig) -> np.ndarray:
     """The cloud within max_range; refused when it has fewer than 2 points there."""
     points = np.asarray(points, np.float32)
     if points.ndim != 2 or points.shape[1] not in (3, 4) or not len(points):
-        raise AprError(f"expected an (N, 3) or (N, 4) cloud with points, got shape {points.shape}")
+        raise PoseModelError(f"expected an (N, 3) or (N, 4) cloud with points, got shape {points.shape}")
     cloud = crop_range(points, 0.0, config.max_range)
     if len(cloud) < 2:
-        raise AprError(f"the scan has {len(cloud)} points within {config.max_range:g} m; the pose model needs a "
-                       "scan with points around the sensor")
+        raise PoseModelError(f"the scan has {len(cloud)} points within {config.max_range:g} m; the pose model "
+                             "needs a scan with points around the sensor")
     return cloud
 
 
@@ -487,8 +488,9 @@ class PoseRegressor:
         for cloud in clouds:
             problem = scan_mismatch(cloud[::4] if len(cloud) >= 4000 else cloud, profile)
             if problem is not None:
-                raise AprError(f"the scan does not look like one of the pose model's sensor ({config.sensor}): "
-                               f"{problem}; expected a scan from the sensor the model was trained on")
+                raise PoseModelError(f"the scan does not look like one of the pose model's sensor "
+                                     f"({config.sensor}): {problem}; expected a scan from the sensor the model "
+                                     "was trained on")
         poses = self._cropped_head_poses(cropped, places)
         spreads = head_spreads(poses)  # uncalibrated: exp(-position spread / 1 m)
         return poses[answer_head(config)], self.confidence(spreads) if self.calibrated else np.exp(-spreads[:, 0])

@@ -45,10 +45,11 @@ from pydantic import Field, model_validator
 from torch import nn
 
 from lidarplace.config import Config
-from lidarplace.models.apr_config import AprError
 from lidarplace.models.pose_common import (
     ConfidenceModel,
+    PoseModelError,
     PoseNormalisation,
+    WindowError,
     place_descriptors,
     place_encoder,
     rigid_fit,
@@ -64,7 +65,7 @@ class ScrConfig(Config):
     """The scene-coordinate model's grid, network and RANSAC (`lidarplace config show train-pose-scr`, under
     `model`)."""
 
-    error: ClassVar[type[Exception]] = AprError
+    error: ClassVar[type[Exception]] = PoseModelError
 
     sensor: str = Field("hdl64", description="sensor profile of the scans")
     rings: int = Field(24, description="rings of the polar grid (24 of 2 m: 48 m around the sensor)")
@@ -105,13 +106,14 @@ class ScrConfig(Config):
     def _check(self) -> ScrConfig:
         get_sensor(self.sensor)
         if self.rings <= 0 or self.sectors <= 0 or not self.ring_m > 0 or not self.class_m > 0:
-            raise AprError("rings, sectors, ring_m and class_m must be positive")
+            raise PoseModelError("rings, sectors, ring_m and class_m must be positive")
         if self.grid not in ("polar", "cartesian") or not self.cell_m > 0:
-            raise AprError(f"grid must be 'polar' or 'cartesian' and cell_m positive, got {self.grid!r}, {self.cell_m}")
+            raise PoseModelError(f"grid must be 'polar' or 'cartesian' and cell_m positive, got {self.grid!r}, "
+                                 f"{self.cell_m}")
         if self.inner_m < 0:
-            raise AprError(f"inner_m must be at least 0, got {self.inner_m}")
+            raise PoseModelError(f"inner_m must be at least 0, got {self.inner_m}")
         if self.place_encoder and self.place_dim <= 0:
-            raise AprError("a place encoder needs place_dim > 0")
+            raise PoseModelError("a place encoder needs place_dim > 0")
         return self
 
     @property
@@ -225,7 +227,7 @@ class SceneCoordinateNet(nn.Module):
     def __init__(self, config: ScrConfig):
         super().__init__()
         if config.classes <= 0:
-            raise AprError("a scene-coordinate network needs its map's classes (config.classes > 0)")
+            raise PoseModelError("a scene-coordinate network needs its map's classes (config.classes > 0)")
         self.config = config
         width = config.width
         polar = config.grid == "polar"
@@ -369,8 +371,8 @@ class ScanWindow:
 
     def __post_init__(self):
         if self.scans < 2 or not self.spacing_m > 0:
-            raise AprError(f"a window takes at least 2 scans at a positive spacing, got {self.scans} scans "
-                           f"{self.spacing_m} m apart")
+            raise WindowError(f"a window takes at least 2 scans at a positive spacing, got {self.scans} scans "
+                              f"{self.spacing_m} m apart")
 
 
 def window_frames(path_m: np.ndarray, frame: int, window: ScanWindow) -> list[int]:
@@ -385,11 +387,11 @@ def window_frames(path_m: np.ndarray, frame: int, window: ScanWindow) -> list[in
 def check_window_size(window: ScanWindow | None, scans: int, method: str = "scene-coordinates") -> None:
     """Refuse a window of `scans` scans where a pose model's `window` cannot take it."""
     if window is None:
-        raise AprError(f"this pose model ({method}) takes one scan: it has no window of earlier scans "
-                       "(lidarplace train-pose --window)")
+        raise WindowError(f"this pose model ({method}) takes one scan: it has no window of earlier scans "
+                          "(lidarplace train-pose --window)")
     if scans > window.scans:
-        raise AprError(f"a window of {scans} scans; this pose model takes at most {window.scans} (the newest and "
-                       f"earlier ones about {window.spacing_m:g} m of path apart)")
+        raise WindowError(f"a window of {scans} scans; this pose model takes at most {window.scans} (the newest "
+                          f"and earlier ones about {window.spacing_m:g} m of path apart)")
 
 
 def solve_window(found: list[tuple], newest_T_scans: np.ndarray, config: ScrConfig, rng: np.random.Generator
@@ -478,11 +480,12 @@ class SceneCoordinateRegressor:
             cloud = np.asarray(cloud)
             which = "the scan" if len(clouds) == 1 else f"scan {index + 1} of {len(clouds)}"
             if cloud.ndim != 2 or cloud.shape[1] < 3 or not len(cloud):
-                raise AprError(f"{which}: expected a non-empty (N, 3) cloud, got shape {cloud.shape}")
+                raise PoseModelError(f"{which}: expected a non-empty (N, 3) cloud, got shape {cloud.shape}")
             problem = scan_mismatch(cloud[::4] if len(cloud) >= 4000 else cloud, profile)
             if problem is not None:
-                raise AprError(f"{which} does not look like one of the pose model's sensor ({self.config.sensor}): "
-                               f"{problem}; expected scans from the sensor the model was trained on")
+                raise PoseModelError(f"{which} does not look like one of the pose model's sensor "
+                                     f"({self.config.sensor}): {problem}; expected scans from the sensor the "
+                                     "model was trained on")
             inputs.append(prepare_scan(cloud[:, :3], self.config))
         return inputs
 
@@ -513,8 +516,8 @@ class SceneCoordinateRegressor:
         the last one's frame; `place`: the last one's descriptor, if computed already). One scan is `predict`."""
         newest_T_scans = np.asarray(newest_T_scans, np.float64)
         if newest_T_scans.shape != (len(clouds), 4, 4):
-            raise AprError(f"expected one 4x4 pose per scan of the window ({len(clouds)}), got an array of shape "
-                           f"{newest_T_scans.shape}")
+            raise WindowError(f"expected one 4x4 pose per scan of the window ({len(clouds)}), got an array of "
+                              f"shape {newest_T_scans.shape}")
         if len(clouds) == 1:
             return self.predict(clouds[0], place)
         check_window_size(self.window, len(clouds), self.method)

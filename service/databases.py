@@ -13,8 +13,8 @@ from pathlib import Path
 
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.database import SQLITE, read_manifest, sqlite_inode
-from lidarplace.models.apr_config import AprError
 from lidarplace.models.encoder import Encoder
+from lidarplace.models.pose_common import PoseModelError
 from lidarplace.service.batching import EncodeBatcher
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
 from lidarplace.service.errors import Conflict, NotFound, Unprocessable
@@ -158,7 +158,7 @@ class Databases:
                     return cached[1]
             try:
                 model = None if stamp is None else _load_pose_model(folder)
-            except AprError:
+            except PoseModelError:
                 if _folder_stamp(folder) != stamp:  # replaced while it was read: read the new one
                     continue
                 raise

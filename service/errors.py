@@ -21,6 +21,7 @@ from lidarplace.index.errors import (
 )
 from lidarplace.index.milvus import MilvusError
 from lidarplace.models.encoder import EncoderError
+from lidarplace.models.pose_common import PoseModelError, WindowError
 from lidarplace.scans.errors import InputError
 
 
@@ -89,6 +90,8 @@ TRANSLATED: list[tuple[type[Exception], type[ApiError]]] = [
     (RankingMismatchError, Conflict),
     (WriterBusyError, Conflict),
     (InputError, MalformedScan),
+    (WindowError, Unprocessable),
+    (PoseModelError, MalformedScan),
     (PlaceError, Unprocessable),
     (EncoderError, Unprocessable),
     (ProtocolError, Unprocessable),

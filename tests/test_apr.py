@@ -14,7 +14,12 @@ from lidarplace.models.apr import (
     spatial_labels,
 )
 from lidarplace.models.apr_config import PRESETS, AprConfig, AprError, preset
-from lidarplace.models.pose_common import PoseNormalisation, log_quaternion, rotation_from_log_quaternion
+from lidarplace.models.pose_common import (
+    PoseModelError,
+    PoseNormalisation,
+    log_quaternion,
+    rotation_from_log_quaternion,
+)
 from lidarplace.scans.preprocess import transform_points
 from lidarplace.scans.sensors import get_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
@@ -187,9 +192,9 @@ def test_bad_configs_are_refused():
         AprConfig(range_channels=(8, 16), range_blocks=(1,))
     with pytest.raises(Exception, match="unknown sensor profile"):
         AprConfig(sensor="hdl128")
-    with pytest.raises(AprError, match="points within 80 m"):
+    with pytest.raises(PoseModelError, match="points within 80 m"):
         prepare_inputs(np.full((5, 4), 200.0, np.float32), TINY)
-    with pytest.raises(AprError, match="with points"):
+    with pytest.raises(PoseModelError, match="with points"):
         prepare_inputs(np.zeros((0, 4), np.float32), TINY)
 
 
@@ -226,7 +231,7 @@ def test_train_keeps_the_best_epoch_resumes_and_saves_load_attach(tmp_path):
         epochs=3, batch_size=3, model=TINY, lti_offsets=(1.0,)), tmp_path / "val", cache)
     assert [row["epoch"] for row in resumed.info["history"]] == [1, 2, 3]
     assert resumed.info["history"][:2] == history  # the first two epochs were not run again
-    with pytest.raises(AprError, match="other training options"):
+    with pytest.raises(PoseModelError, match="other training options"):
         train_pose_model([tmp_path / "map"], tmp_path / "apr", TrainingConfig(epochs=3, batch_size=4, model=TINY),
                          tmp_path / "val", cache)
 
@@ -234,10 +239,10 @@ def test_train_keeps_the_best_epoch_resumes_and_saves_load_attach(tmp_path):
     attach_to_database(tmp_path / "apr", tmp_path / "db")
     assert np.allclose(database_pose_model(tmp_path / "db").predict(clouds[0])[0],
                        load_pose_model(tmp_path / "apr").predict(clouds[0])[0], atol=1e-5)
-    with pytest.raises(AprError, match="not a pose-model checkpoint"):
+    with pytest.raises(PoseModelError, match="not a pose-model checkpoint"):
         load_pose_model(tmp_path / "map")
     (tmp_path / "apr" / "apr.json").write_text("{}")
-    with pytest.raises(AprError, match="format"):
+    with pytest.raises(PoseModelError, match="format"):
         load_pose_model(tmp_path / "apr")
     write_sequence(tmp_path / "no_poses", clouds[:2], None, None)
     with pytest.raises(AprError, match="has no poses"):
@@ -290,7 +295,7 @@ def test_the_place_encoders_descriptor_is_cached_and_enters_the_heads(tmp_path):
     assert not torch.allclose(one, other)  # the descriptor moves the answer
     meta = json.loads((tmp_path / "apr" / "apr.json").read_text())
     (tmp_path / "apr" / "apr.json").write_text(json.dumps({**meta, "place_encoder_hash": "0" * 64}))
-    with pytest.raises(AprError, match="another 'bspr' encoder"):
+    with pytest.raises(PoseModelError, match="another 'bspr' encoder"):
         load_pose_model(tmp_path / "apr")
 
 
@@ -346,7 +351,7 @@ def test_pose_model_refuses_a_scan_of_another_sensor(tmp_path):
     narrow = _cloud(9)
     narrow[:, 1] = np.abs(narrow[:, 0]) * np.tan(np.radians(30)) * np.sign(narrow[:, 1]) * 0.5
     narrow[:, 0] = np.abs(narrow[:, 0]) + 1.0
-    with pytest.raises(AprError, match="pose model's sensor \\(hdl64\\).*azimuth"):
+    with pytest.raises(PoseModelError, match="pose model's sensor \\(hdl64\\).*azimuth"):
         regressor.predict(narrow)
 
 

@@ -6,7 +6,7 @@ import torch
 from conftest import TINY_SCR
 from test_apr import _cloud, _map, _pose
 
-from lidarplace.models.apr_config import AprError
+from lidarplace.models.pose_common import PoseModelError, WindowError
 from lidarplace.models.scene_coordinates import (
     ScanWindow,
     SceneCoordinateNet,
@@ -148,7 +148,7 @@ def test_train_keeps_the_best_epoch_resumes_saves_loads_and_attaches(tmp_path):
         epochs=3, batch_size=4, views=2, cells_per_scan=16, model=TINY), tmp_path / "val", cache)
     assert [row["epoch"] for row in resumed.info["history"]] == [1, 2, 3]
     assert resumed.info["history"][:2] == history
-    with pytest.raises(AprError, match="other training options"):
+    with pytest.raises(PoseModelError, match="other training options"):
         train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
             epochs=3, batch_size=3, views=2, cells_per_scan=16, model=TINY), tmp_path / "val", cache)
 
@@ -162,7 +162,7 @@ def test_train_keeps_the_best_epoch_resumes_saves_loads_and_attaches(tmp_path):
     assert database_pose_model(tmp_path / "db").method == "scene-coordinates"
     meta = json.loads((tmp_path / "scr" / META).read_text())
     (tmp_path / "scr" / META).write_text(json.dumps({**meta, "format": "lidarplace-scr/0"}))
-    with pytest.raises(AprError, match="format"):
+    with pytest.raises(PoseModelError, match="format"):
         load_pose_model(tmp_path / "scr")
 
 
@@ -170,19 +170,19 @@ def test_bad_scans_and_configs_are_refused(tmp_path):
     _map(tmp_path / "map", 4)
     model = train_scene_coordinates([tmp_path / "map"], tmp_path / "scr", ScrTrainingConfig(
         epochs=1, batch_size=4, views=1, cells_per_scan=8, model=TINY), cache_dir=tmp_path / "cache")
-    with pytest.raises(AprError, match="non-empty"):
+    with pytest.raises(PoseModelError, match="non-empty"):
         model.predict(np.zeros((0, 4), np.float32))
     cube = np.random.default_rng(0).uniform(-20, 20, (5000, 3)).astype(np.float32)
-    with pytest.raises(AprError, match="does not look like one of the pose model's sensor"):
+    with pytest.raises(PoseModelError, match="does not look like one of the pose model's sensor"):
         model.predict(cube)
     assert not model.calibrated  # no validation session: the confidence is the inlier share
-    with pytest.raises(AprError, match="positive"):
+    with pytest.raises(PoseModelError, match="positive"):
         ScrConfig(rings=0)
-    with pytest.raises(AprError, match="grid must be"):
+    with pytest.raises(PoseModelError, match="grid must be"):
         ScrConfig(grid="hexagonal")
-    with pytest.raises(AprError, match="views"):
+    with pytest.raises(PoseModelError, match="views"):
         ScrTrainingConfig(views=0).check()
-    with pytest.raises(AprError, match="classes"):
+    with pytest.raises(PoseModelError, match="classes"):
         SceneCoordinateNet(TINY)
 
 
@@ -194,7 +194,7 @@ def test_points_within_the_inner_radius_get_no_cell():
     assert np.all(grid_cells(points, ScrConfig(**{**TINY.as_dict(), "inner_m": 0.0})) >= 0)
     assert ScrConfig().inner_m == 6.0 and ScrConfig(sensor="livox-avia").inner_m == 0.0  # rings of ground returns
     # are a spinning sensor's
-    with pytest.raises(AprError, match="inner_m"):
+    with pytest.raises(PoseModelError, match="inner_m"):
         ScrConfig(inner_m=-1.0)
 
 
@@ -210,7 +210,7 @@ def test_key_point_contrastive_loss_rewards_cells_that_stay_apart():
     assert abs(loss_alike.item() - np.log(2 * 31)) < 0.05  # every negative as close as the positive
     one_cell = torch.zeros(1, 32, dtype=torch.long)
     assert key_point_contrastive_loss(net, apart, one_cell, 0.15, generator).item() == 0.0
-    with pytest.raises(AprError, match="KP-CL"):
+    with pytest.raises(PoseModelError, match="KP-CL"):
         ScrTrainingConfig(contrastive_weight=2.0).check()
 
 
@@ -238,9 +238,9 @@ def test_a_window_takes_the_last_frame_at_least_each_spacing_back_along_the_path
     assert window_frames(path, 60, window) == [0, 15, 30, 45, 60]
     assert window_frames(path, 20, window) == [5, 20] and window_frames(path, 0, window) == [0]
     assert window_frames(path, 100, ScanWindow(3, 14.5)) == [71, 85, 100]
-    with pytest.raises(AprError, match="at least 2 scans"):
+    with pytest.raises(WindowError, match="at least 2 scans"):
         ScanWindow(1, 15.0)
-    with pytest.raises(AprError, match="positive spacing"):
+    with pytest.raises(WindowError, match="positive spacing"):
         ScanWindow(3, 0.0)
 
 
@@ -286,15 +286,15 @@ def test_windows_are_refused_where_the_model_has_none_or_the_poses_do_not_fit(tm
         epochs=1, batch_size=4, views=1, cells_per_scan=8, window_scans=3, model=TINY), cache_dir=tmp_path / "cache")
     assert model.window == ScanWindow(3, 15.0) and not model.window.confidence.calibrated  # no validation session
     three = np.repeat(np.eye(4)[None], 3, axis=0)
-    with pytest.raises(AprError, match="at most 3"):
+    with pytest.raises(WindowError, match="at most 3"):
         model.predict_window(clouds[:4], np.repeat(np.eye(4)[None], 4, axis=0))
-    with pytest.raises(AprError, match="one 4x4 pose per scan"):
+    with pytest.raises(WindowError, match="one 4x4 pose per scan"):
         model.predict_window(clouds[:3], three[:2])
     assert np.allclose(model.predict_window(clouds[:1], three[:1])[0], model.predict(clouds[0])[0])
     unwindowed = train_scene_coordinates([tmp_path / "map"], tmp_path / "one", ScrTrainingConfig(
         epochs=1, batch_size=4, views=1, cells_per_scan=8, window_scans=0, model=TINY), cache_dir=tmp_path / "cache")
     assert load_pose_model(tmp_path / "one").window is None
-    with pytest.raises(AprError, match="takes one scan"):
+    with pytest.raises(WindowError, match="takes one scan"):
         unwindowed.predict_window(clouds[:2], three[:2])
-    with pytest.raises(AprError, match="at least 2 scans"):
+    with pytest.raises(WindowError, match="at least 2 scans"):
         ScrTrainingConfig(window_scans=1).check()

@@ -55,7 +55,6 @@ from lidarplace.config import Config
 from lidarplace.files import write_atomic
 from lidarplace.models.apr import (
     AprConfig,
-    AprError,
     AprNet,
     PoseRegressor,
     answer_head,
@@ -68,7 +67,14 @@ from lidarplace.models.apr import (
     sample_groups,
     sample_points,
 )
-from lidarplace.models.pose_common import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
+from lidarplace.models.apr_config import AprError
+from lidarplace.models.pose_common import (
+    ConfidenceModel,
+    PoseModelError,
+    PoseNormalisation,
+    place_descriptors,
+    place_encoder,
+)
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import crop_range, transform_points
 from lidarplace.scans.projections import range_image_pixels, range_image_size
@@ -572,23 +578,23 @@ def _save_meta(regressor: PoseRegressor, out: Path) -> None:
 def load_apr(folder: str | os.PathLike) -> PoseRegressor:
     folder = Path(folder)
     if not (folder / META).is_file() or not (folder / WEIGHTS).is_file():
-        raise AprError(f"{folder}: not an APR checkpoint; expected {META} and {WEIGHTS} (from `lidarplace "
-                       "train-pose`)")
+        raise PoseModelError(f"{folder}: not an APR checkpoint; expected {META} and {WEIGHTS} (from `lidarplace "
+                             "train-pose`)")
     try:
         meta = json.loads((folder / META).read_text())
         if meta.get("format") != "lidarplace-apr/2":
-            raise AprError(f"{folder}: APR checkpoint format {meta.get('format')!r}; expected 'lidarplace-apr/2' "
-                           "(retrain it with `lidarplace train-pose`)")
+            raise PoseModelError(f"{folder}: APR checkpoint format {meta.get('format')!r}; expected "
+                                 "'lidarplace-apr/2' (retrain it with `lidarplace train-pose`)")
         net = AprNet(AprConfig(**meta["config"]))
         net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
         normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
         confidence = ConfidenceModel(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
                                      meta["confidence"]["orientation_deg"])
     except (json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
-        raise AprError(f"{folder}: unreadable APR checkpoint ({error})") from None
+        raise PoseModelError(f"{folder}: unreadable APR checkpoint ({error})") from None
     net.eval()
     regressor = PoseRegressor(net, normalisation, meta.get("training", {}), confidence)
     if regressor.place_hash != meta.get("place_encoder_hash"):
-        raise AprError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} encoder "
-                       "(its weights changed since); retrain it with `lidarplace train-pose`")
+        raise PoseModelError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} "
+                             "encoder (its weights changed since); retrain it with `lidarplace train-pose`")
     return regressor

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from lidarplace.files import write_atomic
 from lidarplace.models.apr import PoseRegressor
-from lidarplace.models.apr_config import AprError
+from lidarplace.models.pose_common import PoseModelError
 from lidarplace.models.scene_coordinates import SceneCoordinateRegressor
 from lidarplace.training import apr, scene_coordinates
 
@@ -24,8 +24,8 @@ PoseModel = PoseRegressor | SceneCoordinateRegressor
 def load_pose_model(folder: str | os.PathLike) -> PoseModel:
     folder = Path(folder)
     if not (folder / WEIGHTS).is_file() or not any((folder / meta).is_file() for meta in METAS):
-        raise AprError(f"{folder}: not a pose-model checkpoint; expected {WEIGHTS} and {' or '.join(METAS)} "
-                       "(from `lidarplace train-pose`)")
+        raise PoseModelError(f"{folder}: not a pose-model checkpoint; expected {WEIGHTS} and "
+                             f"{' or '.join(METAS)} (from `lidarplace train-pose`)")
     if (folder / scene_coordinates.META).is_file():
         return scene_coordinates.load_scene_coordinates(folder)
     return apr.load_apr(folder)

@@ -11,8 +11,7 @@ import numpy as np
 import torch
 
 from lidarplace.files import write_atomic
-from lidarplace.models.apr_config import AprError
-from lidarplace.models.pose_common import ConfidenceModel
+from lidarplace.models.pose_common import ConfidenceModel, PoseModelError
 
 
 def cosine_schedule(optimiser: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LambdaLR:
@@ -28,8 +27,8 @@ def resume(path: Path, net, optimiser, schedule, rng: np.random.Generator, ident
         return [], None, 0
     state = torch.load(path, weights_only=False)
     if any(state.get(key) != value for key, value in identity.items()):
-        raise AprError(f"{path.parent}: holds a run with other training options or another map; pass another --out "
-                       f"or remove {path} to start again")
+        raise PoseModelError(f"{path.parent}: holds a run with other training options or another map; pass "
+                             f"another --out or remove {path} to start again")
     net.load_state_dict(state["net"])
     optimiser.load_state_dict(state["optimiser"])
     schedule.load_state_dict(state["schedule"])

@@ -42,8 +42,13 @@ from safetensors.torch import save as save_tensors
 
 from lidarplace.config import Config
 from lidarplace.files import write_atomic
-from lidarplace.models.apr_config import AprError
-from lidarplace.models.pose_common import ConfidenceModel, PoseNormalisation, place_descriptors, place_encoder
+from lidarplace.models.pose_common import (
+    ConfidenceModel,
+    PoseModelError,
+    PoseNormalisation,
+    place_descriptors,
+    place_encoder,
+)
 from lidarplace.models.scene_coordinates import (
     ScanWindow,
     SceneCoordinateNet,
@@ -72,7 +77,7 @@ CACHE_VERSION = 2  # 2: views drawn by training.apr.augmentation_transform
 class ScrTrainingConfig(Config):
     """A scene-coordinate training run (`lidarplace train-pose`; `lidarplace config show train-pose-scr`)."""
 
-    error: ClassVar[type[Exception]] = AprError
+    error: ClassVar[type[Exception]] = PoseModelError
 
     epochs: int = Field(14, description="passes over the training views (a resumed run continues up to this number)")
     batch_size: int = Field(16, description="scans per step, at least 2")
@@ -103,16 +108,16 @@ class ScrTrainingConfig(Config):
     @model_validator(mode="after")
     def _check(self) -> ScrTrainingConfig:
         if self.epochs < 1 or self.batch_size < 2 or not self.learning_rate > 0 or self.weight_decay < 0:
-            raise AprError("epochs must be positive, the batch at least 2, the learning rate positive and the "
-                           "weight decay at least 0")
+            raise PoseModelError("epochs must be positive, the batch at least 2, the learning rate positive and "
+                                 "the weight decay at least 0")
         if self.views < 1 or self.cells_per_scan < 1 or min(self.translation, self.lift, self.tilt_deg) < 0 \
                 or not 0 <= self.dropout < 1:
-            raise AprError("views and cells_per_scan must be positive, translation, lift and tilt_deg at least 0, "
-                           "dropout in [0, 1)")
+            raise PoseModelError("views and cells_per_scan must be positive, translation, lift and tilt_deg at "
+                                 "least 0, dropout in [0, 1)")
         if self.max_minutes < 0:
-            raise AprError("max_minutes must be at least 0")
+            raise PoseModelError("max_minutes must be at least 0")
         if self.contrastive_weight < 0 or (self.contrastive_weight > 0) != (self.model.contrastive_dim > 0):
-            raise AprError("KP-CL needs both contrastive_weight > 0 and model.contrastive_dim > 0 (or neither)")
+            raise PoseModelError("KP-CL needs both contrastive_weight > 0 and model.contrastive_dim > 0 (or neither)")
         return self
 
     def check(self) -> None:
@@ -120,7 +125,7 @@ class ScrTrainingConfig(Config):
         if self.window_scans:
             ScanWindow(self.window_scans, self.window_spacing_m)
         if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise AprError(f"device {self.device!r}: this torch build sees no CUDA device; use --device cpu")
+            raise PoseModelError(f"device {self.device!r}: this torch build sees no CUDA device; use --device cpu")
 
 
 @dataclass
@@ -162,7 +167,7 @@ def prepare_views(path: str | os.PathLike, config: ScrTrainingConfig, augmented:
     path = Path(path)
     sequence = open_sequence(path)
     if sequence.poses is None:
-        raise AprError(f"{path}: has no poses; pose-model training and validation need one pose per frame")
+        raise PoseModelError(f"{path}: has no poses; pose-model training and validation need one pose per frame")
     model = config.model
     views = config.views if augmented else 1
     tilt = np.radians(config.tilt_deg)  # any yaw, a small roll and pitch, a shift in the plane and in height
@@ -264,7 +269,7 @@ def train_scene_coordinates(sequence_paths: list[str | os.PathLike], out: str | 
     `progress(stage, done, total, stats)` is called while preparing ("prepare") and after each step ("train")."""
     config.check()
     if not sequence_paths:
-        raise AprError("no map sequences to train on")
+        raise PoseModelError("no map sequences to train on")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -373,8 +378,9 @@ def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegresso
     try:
         meta = json.loads((folder / META).read_text())
         if meta.get("format") != FORMAT:
-            raise AprError(f"{folder}: scene-coordinate checkpoint format {meta.get('format')!r}; expected "
-                           f"{FORMAT!r} (retrain it with `lidarplace train-pose --method scene-coordinates`)")
+            raise PoseModelError(f"{folder}: scene-coordinate checkpoint format {meta.get('format')!r}; "
+                                 f"expected {FORMAT!r} (retrain it with `lidarplace train-pose --method "
+                                 "scene-coordinates`)")
         # a checkpoint from before `inner_m` existed used every point
         net = SceneCoordinateNet(ScrConfig.from_dict({"inner_m": 0.0, **meta["config"]}))
         net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
@@ -386,12 +392,12 @@ def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegresso
         if window is not None:
             window = ScanWindow(window["scans"], window["spacing_m"], _confidence_model(window["confidence"]))
     except (OSError, json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
-        raise AprError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
+        raise PoseModelError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
     regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence,
                                          window)
     if regressor.place_hash != meta.get("place_encoder_hash"):
-        raise AprError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} encoder "
-                       "(its weights changed since); retrain it with `lidarplace train-pose`")
+        raise PoseModelError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} "
+                             "encoder (its weights changed since); retrain it with `lidarplace train-pose`")
     return regressor
 
 
