@@ -244,8 +244,9 @@ class BSPR(LearnedEncoder):
         options = self.preprocess
         shape = {"rings": options["rings"], "sectors": options["sectors"], "max_range": options["polar_range"],
                  "fov_deg": self.fov_deg}
-        density = polar_image(cloud, reduction="density", **shape)
-        height = polar_image(cloud, reduction="max-height", height_offset=options["height_offset"], **shape)
+        density = polar_image(cloud, reduction="density", check_input=False, **shape)
+        height = polar_image(cloud, reduction="max-height", height_offset=options["height_offset"],
+                             check_input=False, **shape)
         return np.stack([np.log1p(density), np.clip(height, 0.0, None) / 10.0]).astype(np.float32)
 
     def in_view(self, cloud: np.ndarray) -> np.ndarray:
@@ -260,7 +261,7 @@ class BSPR(LearnedEncoder):
 
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
         cloud = self.in_view(cloud)
-        points = farthest_point_sample(cloud, self.preprocess["points"], seed)
+        points = farthest_point_sample(cloud, self.preprocess["points"], seed, check_input=False)
         neighbours, distances = knn(points, self.preprocess["neighbours"])
         return {"polar": self.polar(cloud), "points": points, "neighbours": neighbours, "distances": distances}
 

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from lidarplace.scans.cloud import CloudError, as_cloud
+
 
 class EncoderError(ValueError):
     """Bad input to an encoder, or an unknown encoder name or option."""
@@ -49,16 +51,14 @@ def wrap_angle(radians: np.ndarray) -> np.ndarray:
 
 
 def check_points(points: Any) -> np.ndarray:
-    """Validate one point cloud and return its finite x, y, z as float32 (N, 3)."""
-    array = np.asarray(points)
-    if array.ndim != 2 or array.shape[1] not in (3, 4):
-        raise EncoderError(f"expected a point cloud of shape (N, 3) or (N, 4), got shape {array.shape}")
-    if not np.issubdtype(array.dtype, np.number):
-        raise EncoderError(f"expected numeric points, got dtype {array.dtype}")
-    xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
-    if np.isfinite(xyz).all():  # 0.07 ms on a 121k-point scan, against 2.9 ms for the row test below
-        return xyz
-    return np.compress(np.isfinite(xyz).all(axis=1), xyz, axis=0)
+    """An encoder's entry check of one point cloud (`scans.cloud.as_cloud`, as EncoderError): the x, y, z of its
+    finite points, float32 (N, 3), a view of `points` when they are a float32 cloud without non-finite points
+    (a cloud checked where it entered, a file or an HTTP body, is not copied again). Empty when no point is
+    finite; each encoder says what it needs."""
+    try:
+        return as_cloud(points, convert=True, non_finite="drop", allow_empty=True)[:, :3]
+    except CloudError as error:
+        raise EncoderError(str(error)) from None
 
 
 def l2_normalise(vectors: np.ndarray) -> np.ndarray:

@@ -67,7 +67,8 @@ def with_defaults(model: type[Config], options: dict[str, Any]) -> dict[str, Any
 
 
 def prepare_cloud(points: np.ndarray, preprocess: dict[str, Any]) -> np.ndarray:
-    """Steps 1-3 of the preprocessing: the (M, 3) float32 prepared cloud of one scan."""
+    """Steps 1-3 of the preprocessing: the (M, 3) float32 prepared cloud of one scan. The scan is checked here
+    (`check_points`), once; what follows trusts it."""
     xyz = check_points(points)
     if len(xyz) == 0:
         raise EncoderError("the scan has no finite points")
@@ -81,7 +82,7 @@ def prepare_cloud(points: np.ndarray, preprocess: dict[str, Any]) -> np.ndarray:
     rng = np.random.default_rng(preprocess["seed"])
     if len(inside) > preprocess["presample"]:
         inside = np.take(inside, rng.choice(len(inside), preprocess["presample"], replace=False), axis=0)
-    voxels = voxel_downsample(inside, preprocess["voxel_size"])
+    voxels = voxel_downsample(inside, preprocess["voxel_size"], check_input=False)  # checked by check_points
     if len(voxels) > preprocess["max_voxels"]:
         voxels = voxels[rng.choice(len(voxels), preprocess["max_voxels"], replace=False)]
     return voxels
@@ -173,7 +174,7 @@ class LearnedEncoder(Encoder):
 
     @abstractmethod
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
-        """Step 4: the arrays of one sample from its prepared cloud."""
+        """Step 4: the arrays of one sample from its prepared cloud (from `prepare_cloud`, so not checked again)."""
 
     @property
     def dim(self) -> int:

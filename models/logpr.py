@@ -200,7 +200,7 @@ class LoGPR(LearnedEncoder):
         return LoGPRNet(**network)
 
     def network_inputs(self, cloud: np.ndarray, seed: int) -> dict[str, np.ndarray]:
-        inputs = {"points": farthest_point_sample(cloud, self.preprocess["points"], seed)}
+        inputs = {"points": farthest_point_sample(cloud, self.preprocess["points"], seed, check_input=False)}
         if self.config["network"]["whole_cloud"]:
             # repeated up to a fixed size so that scans batch (a repeated point counts twice in its voxel's mean)
             inputs["cloud"] = np.resize(cloud, (self.preprocess["max_voxels"], 3))

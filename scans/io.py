@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from lidarplace.files import write_atomic
+from lidarplace.scans.cloud import CloudError, as_cloud
 from lidarplace.scans.errors import InputError
 from lidarplace.scans.pcd import PCDFormatError, format_pcd, parse_pcd
 from lidarplace.scans.ply import PLYFormatError, parse_ply
@@ -151,19 +152,17 @@ def decode_scan(data: bytes, format: str | None = None, source: str = "<bytes>")
 
 
 def finish_scan(source: str, format: str, points: np.ndarray, fields, extra: dict) -> Scan:
-    """A Scan of decoded (N, 3) or (N, 4) points: a float32 copy of its own, non-finite points dropped."""
-    points = np.array(points, dtype=np.float32, order="C")
-    if points.ndim != 2 or points.shape[1] not in (3, 4):
-        raise ScanReadError(source, f"expected (N, 3) or (N, 4) points, got shape {points.shape}")
-    finite = np.isfinite(points)
-    keep = np.ones(len(points), dtype=bool) if finite.all() else finite.all(axis=1)
-    if not keep.any():
-        problem = "holds no points" if len(points) == 0 else f"none of its {len(points)} points is finite"
-        raise ScanReadError(source, f"{problem}; expected at least one point with finite x, y, z")
-    dropped = int(len(points) - keep.sum())
-    if dropped:
-        points = points[keep]
-        extra = {name: values[keep] for name, values in extra.items()}
+    """A Scan of decoded (N, 3) or (N, 4) points: checked (`scans.cloud.as_cloud`), float32, an array of its own
+    (not a view of the bytes it was decoded from), non-finite points dropped."""
+    try:
+        points, kept = as_cloud(points, source, convert=True, non_finite="drop", return_kept=True)
+    except CloudError as error:
+        raise ScanReadError(source, error.problem) from None
+    if kept is not None:  # points is a new array of the finite ones
+        extra = {name: values[kept] for name, values in extra.items()}
+    elif points.base is not None or not points.flags.c_contiguous:
+        points = points.copy(order="C")
+    dropped = 0 if kept is None else int(len(kept) - len(points))
     return Scan(points, format, tuple(fields), extra, dropped)
 
 
@@ -229,14 +228,11 @@ def _numeric(array: np.ndarray, source: str, what: str) -> np.ndarray:
     return array
 
 
-def _from_array(array: np.ndarray, source: str, what: str):
+def _from_array(array: np.ndarray, source: str):
+    """The points of a plain or structured array; `finish_scan` checks them."""
     if array.dtype.names:
         return scan_from_fields(array, source)
-    array = _numeric(array, source, what)
-    if array.ndim != 2 or array.shape[1] not in (3, 4):
-        raise ScanReadError(source, f"{what} has shape {array.shape}; expected (N, 3) x, y, z or (N, 4) with "
-                                    "intensity")
-    return array, ("x", "y", "z", "intensity")[: array.shape[1]], {}
+    return array, ("x", "y", "z", "intensity")[: array.shape[-1]] if array.ndim == 2 else (), {}
 
 
 # numpy parses a .npy header with ast.literal_eval, which CPython 3.11 fails on when two threads run it at once
@@ -252,14 +248,14 @@ def load_npy(source) -> np.ndarray:
 
 
 def _decode_npy(data: bytes, source: str):
-    return _from_array(load_npy(io.BytesIO(data)), source, "array")
+    return _from_array(load_npy(io.BytesIO(data)), source)
 
 
 def _decode_npz(data: bytes, source: str):
     with NPY_LOCK, np.load(io.BytesIO(data), allow_pickle=False) as archive:
         names = list(archive.files)
         if "points" in names:
-            return _from_array(archive["points"], source, "array 'points'")
+            return _from_array(archive["points"], source)
         if {"x", "y", "z"} <= set(names):
             columns = {name: _numeric(archive[name].reshape(-1), source, f"array {name!r}") for name in names}
             if len({len(values) for values in columns.values()}) != 1:
@@ -268,7 +264,7 @@ def _decode_npz(data: bytes, source: str):
             points = np.column_stack([columns[name] for name in ("x", "y", "z", *intensity)])
             return points, tuple(names), {}
         if len(names) == 1:
-            return _from_array(archive[names[0]], source, f"array {names[0]!r}")
+            return _from_array(archive[names[0]], source)
     raise ScanReadError(source, f"npz holds arrays {', '.join(names) or 'none'}; expected 'points', "
                                 "or x, y, z, or a single array")
 
@@ -277,18 +273,9 @@ _DECODERS = {"kitti": _decode_kitti, "nclt": _decode_nclt, "pnv": _decode_pnv, "
              "ply": _decode_ply, "npy": _decode_npy, "npz": _decode_npz}
 
 
-def _as_cloud(points: np.ndarray) -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] not in (3, 4):
-        raise ValueError(f"expected an (N, 3) or (N, 4) point array, got shape {points.shape}")
-    if points.dtype.kind not in "fiu":
-        raise ValueError(f"expected a numeric point array, got dtype {points.dtype}")
-    return np.ascontiguousarray(points, dtype=np.float32)
-
-
 def write_kitti_bin(path: str | os.PathLike, points: np.ndarray, sync: bool = True) -> None:
     """KITTI `.bin`: float32 x, y, z, intensity records (intensity 0 for an (N, 3) cloud)."""
-    cloud = _as_cloud(points)
+    cloud = as_cloud(points, convert=True, non_finite="keep", allow_empty=True)
     if cloud.shape[1] == 3:
         cloud = np.column_stack([cloud, np.zeros(len(cloud), np.float32)])
     write_atomic(path, cloud.astype("<f4").tobytes(), sync)
@@ -296,4 +283,5 @@ def write_kitti_bin(path: str | os.PathLike, points: np.ndarray, sync: bool = Tr
 
 def write_pcd(path: str | os.PathLike, points: np.ndarray, binary: bool = True, sync: bool = True) -> None:
     """PCD v0.7, binary (default) or ascii, with fields x y z [intensity]."""
-    write_atomic(path, format_pcd(_as_cloud(points), binary=binary), sync)
+    write_atomic(path, format_pcd(as_cloud(points, convert=True, non_finite="keep", allow_empty=True), binary=binary),
+                 sync)

@@ -1,35 +1,19 @@
-"""Point-cloud preprocessing: validation, cropping, voxelising, ground removal, sampling, normalisation.
+"""Point-cloud preprocessing: cropping, voxelising, ground removal, sampling, normalisation.
 
 Every function takes a float32 array of shape (N, 3) (x, y, z) or (N, 4) (x, y, z, intensity) in the sensor
 frame (x forward, z up, metres) and returns new arrays; nothing is changed in place. Extra columns after xyz
 (intensity) travel with their points.
+
+Each function checks its cloud with `lidarplace.scans.cloud.as_cloud` (CloudError for a bad one), unless
+called with `check_input=False` by code that has checked it already (an encoder after its entry check): inside,
+a cloud is trusted, not checked again.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from lidarplace.scans.errors import InputError
-
-
-class CloudError(InputError):
-    """A point cloud that is not a non-empty, finite float array of shape (N, 3) or (N, 4)."""
-
-
-def as_cloud(points, name: str = "points") -> np.ndarray:
-    """Check that ``points`` is a non-empty, finite (N, 3) or (N, 4) float array and return it as float32."""
-    if not isinstance(points, np.ndarray):
-        raise CloudError(name, f"expected a numpy array of shape (N, 3) or (N, 4), got {type(points).__name__}")
-    if points.ndim != 2 or points.shape[1] not in (3, 4):
-        raise CloudError(name, f"expected shape (N, 3) or (N, 4), got {points.shape}")
-    if not np.issubdtype(points.dtype, np.floating):
-        raise CloudError(name, f"expected a float32 (or other float) array, got dtype {points.dtype}")
-    if len(points) == 0:
-        raise CloudError(name, "empty; expected at least one point")
-    if not np.isfinite(points).all():
-        bad = int((~np.isfinite(points).all(axis=1)).sum())
-        raise CloudError(name, f"{bad} of {len(points)} points have NaN or infinite coordinates")
-    return np.asarray(points, dtype=np.float32)
+from lidarplace.scans.cloud import CloudError, as_cloud
 
 
 def _positive(value: float, name: str) -> float:
@@ -46,28 +30,33 @@ def _interval(low: float, high: float, name: str) -> tuple[float, float]:
     return low, high
 
 
-def crop_range(points: np.ndarray, min_range: float = 0.0, max_range: float = np.inf) -> np.ndarray:
+def crop_range(points: np.ndarray, min_range: float = 0.0, max_range: float = np.inf, *,
+               check_input: bool = True) -> np.ndarray:
     """Keep the points whose 3-D distance from the sensor lies in [min_range, max_range]."""
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     low, high = _interval(min_range, max_range, "range crop")
     squared = np.einsum("ij,ij->i", points[:, :3], points[:, :3])
     return points[(squared >= low * low) & (squared <= high * high)]
 
 
-def crop_height(points: np.ndarray, z_min: float = -np.inf, z_max: float = np.inf) -> np.ndarray:
+def crop_height(points: np.ndarray, z_min: float = -np.inf, z_max: float = np.inf, *,
+                check_input: bool = True) -> np.ndarray:
     """Keep the points with z in [z_min, z_max]."""
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     low, high = _interval(z_min, z_max, "height crop")
     return points[(points[:, 2] >= low) & (points[:, 2] <= high)]
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+def voxel_downsample(points: np.ndarray, voxel_size: float, *, check_input: bool = True) -> np.ndarray:
     """Replace the points of each occupied voxel by their mean (xyz and intensity alike).
 
     Voxels are anchored at the origin (voxel i spans [i * size, (i + 1) * size) on each axis), so two clouds in
     the same frame share voxel boundaries. The output is ordered by voxel key, which makes it deterministic.
     """
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     size = _positive(voxel_size, "voxel_size")
     keys = np.floor(points[:, :3] / size).astype(np.int64)
     keys -= keys.min(axis=0)
@@ -92,6 +81,8 @@ def fit_ground_plane(
     low_fraction: float = 0.25,
     scored_points: int = 4096,
     seed: int = 0,
+    *,
+    check_input: bool = True,
 ) -> np.ndarray | None:
     """Fit the ground as the near-horizontal plane below the sensor with the most points near it (RANSAC).
 
@@ -103,7 +94,7 @@ def fit_ground_plane(
     (c > 0), so that a x + b y + c z + d is the height above the ground; None if no hypothesis qualifies
     (a scan that sees no ground).
     """
-    xyz = as_cloud(points)[:, :3].astype(np.float64)
+    xyz = (as_cloud(points) if check_input else points)[:, :3].astype(np.float64)
     distance = _positive(distance, "distance")
     if not 0 < low_fraction <= 1:
         raise ValueError(f"low_fraction must be in (0, 1]; got {low_fraction}")
@@ -129,22 +120,26 @@ def fit_ground_plane(
     return np.append(normal, -normal @ centre)
 
 
-def ground_mask(points: np.ndarray, distance: float = 0.2, seed: int = 0, **fit_options) -> np.ndarray:
+def ground_mask(points: np.ndarray, distance: float = 0.2, seed: int = 0, *, check_input: bool = True,
+                **fit_options) -> np.ndarray:
     """Boolean (N,) mask of ground points: those within ``distance`` of the fitted ground plane.
 
     All False when no ground plane is found. ``fit_options`` go to :func:`fit_ground_plane`.
     """
-    points = as_cloud(points)
-    plane = fit_ground_plane(points, distance=distance, seed=seed, **fit_options)
+    if check_input:
+        points = as_cloud(points)
+    plane = fit_ground_plane(points, distance=distance, seed=seed, check_input=False, **fit_options)
     if plane is None:
         return np.zeros(len(points), dtype=bool)
     return np.abs(points[:, :3].astype(np.float64) @ plane[:3] + plane[3]) < distance
 
 
-def remove_ground(points: np.ndarray, distance: float = 0.2, seed: int = 0, **fit_options) -> np.ndarray:
+def remove_ground(points: np.ndarray, distance: float = 0.2, seed: int = 0, *, check_input: bool = True,
+                  **fit_options) -> np.ndarray:
     """The points that are not ground (see :func:`ground_mask`)."""
-    points = as_cloud(points)
-    return points[~ground_mask(points, distance=distance, seed=seed, **fit_options)]
+    if check_input:
+        points = as_cloud(points)
+    return points[~ground_mask(points, distance=distance, seed=seed, check_input=False, **fit_options)]
 
 
 def _sample_count(count: int) -> int:
@@ -153,15 +148,17 @@ def _sample_count(count: int) -> int:
     return int(count)
 
 
-def random_sample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+def random_sample(points: np.ndarray, count: int, seed: int = 0, *, check_input: bool = True) -> np.ndarray:
     """Exactly ``count`` points drawn without replacement; with fewer points, all of them repeated in turn."""
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     count = _sample_count(count)
     order = np.random.default_rng(seed).permutation(len(points))
     return points[np.resize(order, count)]
 
 
-def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0, *, check_input: bool = True
+                           ) -> np.ndarray:
     """Indices, ascending, of ``min(count, N)`` points chosen by farthest-point sampling from a seeded random
     start.
 
@@ -170,7 +167,7 @@ def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.
     """
     import open3d as o3d  # here, not at import: open3d takes 0.85 s to load, this module 0.13 s
 
-    xyz = as_cloud(points)[:, :3].astype(np.float64)
+    xyz = (as_cloud(points) if check_input else points)[:, :3].astype(np.float64)
     count = min(_sample_count(count), len(xyz))
     start = int(np.random.default_rng(seed).integers(len(xyz)))
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
@@ -178,19 +175,22 @@ def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.
     return np.asarray(cloud.farthest_point_down_sample(count, start).normals)[:, 0].astype(np.int64)
 
 
-def farthest_point_sample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+def farthest_point_sample(points: np.ndarray, count: int, seed: int = 0, *, check_input: bool = True
+                          ) -> np.ndarray:
     """Exactly ``count`` points by farthest-point sampling; with fewer points, all of them repeated in turn."""
-    points = as_cloud(points)
-    return points[np.resize(farthest_point_indices(points, count, seed), _sample_count(count))]
+    if check_input:
+        points = as_cloud(points)
+    return points[np.resize(farthest_point_indices(points, count, seed, check_input=False), _sample_count(count))]
 
 
-def normalize_to_unit_sphere(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def normalize_to_unit_sphere(points: np.ndarray, *, check_input: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Centre the cloud on its centroid and scale it so that the farthest point lies on the unit sphere.
 
     Returns the normalised cloud (intensity unchanged) and the 4x4 float64 transform T with
     ``[x', y', z', 1] = T @ [x, y, z, 1]``; ``np.linalg.inv(T)`` maps back.
     """
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     xyz = points[:, :3].astype(np.float64)
     centre = xyz.mean(axis=0)
     radius = np.linalg.norm(xyz - centre, axis=1).max()
@@ -204,9 +204,10 @@ def normalize_to_unit_sphere(points: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return out, transform
 
 
-def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+def transform_points(points: np.ndarray, transform: np.ndarray, *, check_input: bool = True) -> np.ndarray:
     """Apply a 4x4 rigid transform to the xyz of a cloud (computed in float64); intensity unchanged."""
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     transform = np.asarray(transform, dtype=np.float64)
     if transform.shape != (4, 4) or not np.isfinite(transform).all():
         raise ValueError(f"transform must be a finite 4x4 matrix; got shape {transform.shape}")

@@ -17,13 +17,16 @@ Pixel conventions (all images are float32, indexed ``image[row, column]``):
   the vertical field of view, column 0 is yaw = +pi (behind, to the left) and yaw = 0 (forward) is column W/2.
   For a sensor with a horizontal field of view h narrower than 2 pi the columns span that field:
   ``u = (1/2 - yaw / h) W``, which is eq. (2) when h = 2 pi.
+
+Each image checks its cloud with `lidarplace.scans.cloud.as_cloud` (CloudError for a bad one), unless called
+with `check_input=False` by code that has checked it already (an encoder after its entry check).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from lidarplace.scans.preprocess import as_cloud
+from lidarplace.scans.cloud import as_cloud
 from lidarplace.scans.sensors import SensorProfile, get_sensor
 
 
@@ -53,9 +56,11 @@ def _max_per_cell(cells: np.ndarray, values: np.ndarray, cell_count: int, empty:
     return best
 
 
-def bev_density(points: np.ndarray, extent: float = 40.0, resolution: float = 0.4) -> np.ndarray:
+def bev_density(points: np.ndarray, extent: float = 40.0, resolution: float = 0.4, *,
+                check_input: bool = True) -> np.ndarray:
     """Number of points in each BEV pixel, (size, size) float32 (BEVPlace++ uses +-40 m at 0.4 m)."""
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     cells, _, size = _bev_cells(points, extent, resolution)
     return np.bincount(cells, minlength=size * size).astype(np.float32).reshape(size, size)
 
@@ -66,12 +71,15 @@ def bev_max_height(
     resolution: float = 0.4,
     height_offset: float = 0.0,
     empty: float = 0.0,
+    *,
+    check_input: bool = True,
 ) -> np.ndarray:
     """Highest ``z + height_offset`` in each BEV pixel, ``empty`` where no point falls.
 
     Pass a sensor's ``mounting_height`` as ``height_offset`` to get heights above the ground.
     """
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     cells, inside, size = _bev_cells(points, extent, resolution)
     heights = points[inside, 2] + np.float32(height_offset)
     return _max_per_cell(cells, heights, size * size, empty).reshape(size, size)
@@ -114,6 +122,8 @@ def polar_image(
     reduction: str = "max-height",
     height_offset: float = 0.0,
     fov_deg: float = 360.0,
+    *,
+    check_input: bool = True,
 ) -> np.ndarray:
     """Ring x sector image, (rings, sectors) float32 (defaults: ScanContext's 20 x 60 over 80 m).
 
@@ -121,7 +131,8 @@ def polar_image(
     ScanContext) or ``"density"`` (number of points in the bin). ``fov_deg`` below 360 spreads the sectors
     over that field of view ahead (+x) instead of all around (`polar_cells`).
     """
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     if rings <= 0 or sectors <= 0 or not max_range > 0:
         raise ValueError(f"rings, sectors and max_range must be positive; got {rings}, {sectors}, {max_range}")
     if reduction not in ("max-height", "density"):
@@ -165,9 +176,12 @@ def range_image_pixels(
     sensor: SensorProfile | str,
     height: int | None = None,
     width: int | None = None,
+    *,
+    check_input: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Row, column and range of every point inside the sensor's field of view, and the mask of those points."""
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     sensor = _sensor(sensor)
     height, width = _resolved_size(sensor, height, width)
     xyz = points[:, :3].astype(np.float64)
@@ -189,16 +203,19 @@ def range_image(
     sensor: SensorProfile | str,
     height: int | None = None,
     width: int | None = None,
+    *,
+    check_input: bool = True,
 ) -> np.ndarray:
     """Spherical range image (2, height, width) float32: channel 0 range (m), channel 1 intensity.
 
     Size defaults to :func:`range_image_size`; each pixel keeps its nearest return; empty pixels are 0, and
     so is the intensity channel of a cloud without intensity.
     """
-    points = as_cloud(points)
+    if check_input:
+        points = as_cloud(points)
     sensor = _sensor(sensor)
     height, width = _resolved_size(sensor, height, width)
-    row, column, ranges, inside = range_image_pixels(points, sensor, height, width)
+    row, column, ranges, inside = range_image_pixels(points, sensor, height, width, check_input=False)
     cells = row * width + column
     # Pack (range, point number) into one int64 per point: the bits of a positive float32 order like the
     # float, so the minimum key of a pixel names its nearest point (ties go to the lower point number).

@@ -43,9 +43,10 @@ def stack_submap(
         raise IndexError(f"reference scan {reference} out of range for {len(clouds)} scans")
     reference_T_world = np.linalg.inv(poses[reference])
     stacked = np.concatenate(
-        [transform_points(cloud, reference_T_world @ pose) for cloud, pose in zip(clouds, poses, strict=True)]
+        [transform_points(cloud, reference_T_world @ pose, check_input=False)
+         for cloud, pose in zip(clouds, poses, strict=True)]
     )
-    return stacked if voxel_size is None else voxel_downsample(stacked, voxel_size)
+    return stacked if voxel_size is None else voxel_downsample(stacked, voxel_size, check_input=False)
 
 
 def sequence_submap(
