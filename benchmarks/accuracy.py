@@ -21,8 +21,8 @@ its own distance (`scancontext`: the column-shift distance, as its reference; `b
 (bundled weights) or NAME=CHECKPOINT_FOLDER, either followed by encoder options, e.g. `scancontext,fov_deg=70.4`.
 
 `--pose-ranked` adds a row for each encoder that ranks as the service's query does once it registers: its
-LOCATE_K best places, the first `--verify-top` of them registered onto the query (default 3, as `lidarplace
-locate` does; a HTTP query registers 1 unless it asks for more) by `lidarplace.localisation.verify`, uncalibrated as in
+LOCATE_K best places, the first `--verify-top` of them registered onto the query (default 3, the setting of the
+docs' figures; a query registers 1 unless it asks for more) by `lidarplace.localisation.verify`, uncalibrated as in
 a database no one has calibrated, and where one verifies, the places nearest its pose among those and the ones
 around it (`lidarplace.localisation.locate`); a query's score stays its best descriptor distance.
 
@@ -49,9 +49,10 @@ from lidarplace.evaluation.retrieval import cosine_top_k
 from lidarplace.evaluation.scoring import Session, evaluate_session_pairs, evaluate_within_sequence
 from lidarplace.index.database import RERANK_CANDIDATES, Match
 from lidarplace.index.store import Place
-from lidarplace.localisation.locate import POSE_NEIGHBOURHOOD, POSE_NEIGHBOURS, nearest_first
+from lidarplace.localisation.locate import LocaliseConfig, nearest_first
 from lidarplace.localisation.place_scans import DEFAULT_VOXEL, downsample
 from lidarplace.localisation.verify import verify
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.scans.synthetic import KINDS, classify_revisits
@@ -64,7 +65,8 @@ PLACES = get_protocol("pnv")
 BREAK = 3600.0
 SHOWN_KINDS = ("same", "opposite", "lateral")
 DISTANCE_BANDS = (4.0, 10.0)  # metres: bands 0-4, 4-10 and 10-25 (pnv's positive radius)
-LOCATE_K, LOCATE_VERIFY_TOP = 5, 3  # `lidarplace locate`'s default top_n and verify_top (the service's top_n)
+LOCALISE = LocaliseConfig()
+LOCATE_K, LOCATE_VERIFY_TOP = LOCALISE.top_n, 3  # a query's default top_n; the docs' figures register 3
 
 
 class Ranker:
@@ -136,7 +138,7 @@ class Frames:
 def pose_ranked_search(search, encoder, query_vectors, db_vectors, query_payloads, db_payloads,
                        query_frames: Frames, db_frames: Frames, verify_top: int = LOCATE_VERIFY_TOP):
     """What `locate` answers: `search`'s LOCATE_K best, the first `verify_top` registered and, where one verifies,
-    the LOCATE_K nearest its pose of those and of the POSE_NEIGHBOURS best by cosine within POSE_NEIGHBOURHOOD
+    the LOCATE_K nearest its pose of those and of the `pose_neighbours` best by cosine within `pose_neighbourhood`
     (the rows a database search within that radius returns). Distances: the retrieved ones, ascending."""
 
     def ranked(row: int, allowed: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -145,8 +147,9 @@ def pose_ranked_search(search, encoder, query_vectors, db_vectors, query_payload
         best = verify(query_frames.cloud(row), matches[:verify_top], db_frames).best
         if best is not None:
             pose = best.world_T_query
-            near = allowed[np.linalg.norm(db_frames.poses[allowed, :2, 3] - pose[:2, 3], axis=1) <= POSE_NEIGHBOURHOOD]
-            near = near[np.argsort(-(db_vectors[near] @ query_vectors[row]), kind="stable")[:POSE_NEIGHBOURS]]
+            metres = np.linalg.norm(db_frames.poses[allowed, :2, 3] - pose[:2, 3], axis=1)
+            near = allowed[metres <= LOCALISE.pose_neighbourhood]
+            near = near[np.argsort(-(db_vectors[near] @ query_vectors[row]), kind="stable")[:LOCALISE.pose_neighbours]]
             near = near[~np.isin(near, ids)]
             matches = nearest_first(matches + matches_of(row, near, np.zeros(len(near)), registered=False), pose)
         return np.array([m.place.frame for m in matches[:k]]), np.sort(distances)[:min(k, len(matches))]
@@ -278,6 +281,7 @@ def score_worlds(rankers: list[Ranker], worlds: dict[str, Path]) -> dict:
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worlds", nargs="+", type=Path, help="simulate output folders (default: simulate here)")
     parser.add_argument("--encoders", nargs="+", default=["scancontext", "bspr", "logpr"])

@@ -224,7 +224,7 @@ def hku_rows(args) -> list[dict]:
 
     from lidarplace.index.build import build_database
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.localisation.locate import locate
+    from lidarplace.localisation.locate import Localiser
     from lidarplace.localisation.place_scans import keep_place_scans
     from lidarplace.localisation.verify import RegistrationConfig
     from lidarplace.models.scancontext import ScanContext
@@ -236,10 +236,10 @@ def hku_rows(args) -> list[dict]:
     registration = RegistrationConfig(voxel_sizes=(0.4, 0.2, 0.1), yaw_hypotheses=8)  # as docs/pose.md for hku_1
     poses, seconds = [], []
     with PlaceDatabase.open(db) as database:
+        localiser = Localiser(database, ScanContext(), registration=registration)
         for frame in range(len(test)):
             start = time.perf_counter()
-            answer = locate(database, ScanContext(), test.read(frame).points, k=5, verify_top=3,
-                            config=registration)
+            answer = localiser.locate(test.read(frame).points, top_n=5, verify_top=3)
             seconds.append(time.perf_counter() - start)
             fittest = max(answer.verification.candidates, key=lambda c: c.registration.fitness)
             poses.append(fittest.world_T_query)

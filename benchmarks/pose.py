@@ -25,7 +25,7 @@ from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, w
 from lidarplace.index.build import build_database
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.localisation.calibrate import Tolerance, calibrate_database
-from lidarplace.localisation.locate import database_encoder, locate_sequence
+from lidarplace.localisation.locate import Localiser, database_encoder
 from lidarplace.localisation.place_scans import keep_place_scans
 from lidarplace.localisation.verify import METHODS, Calibration, RegistrationConfig
 from lidarplace.models.scancontext import ScanContext
@@ -89,8 +89,8 @@ def main() -> None:
 
     query = open_sequence(out / "sim" / "02")
     with PlaceDatabase.open(db) as database:
-        located = locate_sequence(database, database_encoder(database), query, k=5, verify_top=args.verify_top,
-                                  pose_model=pose_model, config=registration)
+        localiser = Localiser(database, database_encoder(database), pose_model, registration=registration)
+        located = localiser.locate_sequence(query, top_n=5, verify_top=args.verify_top)
     estimates, top1 = estimates_from_located(located)
     result = evaluate_poses(query.poses, estimates, top1)
     map_positions = open_sequence(out / "sim" / "00").poses[:, :2, 3]
@@ -129,11 +129,11 @@ def main() -> None:
     recall = right.sum() / max(reachable.sum(), 1)
     print(f"verification: {verified.sum()} verified of {len(located)}; precision {precision:.3f}, recall "
           f"{recall:.3f} (of the {reachable.sum()} queries with a right candidate among the registered)")
-    for key in ("describe", "search", "apr", "registration"):
-        values = [a.seconds[key] for a in located if key in a.seconds]
+    for key in ("encode", "search", "apr", "verify"):
+        values = [a.timings_ms[key] for a in located if key in a.timings_ms]
         if values:
-            print(f"ms per query, {key:<12}: median {1000 * np.median(values):7.1f}  mean {1000 * np.mean(values):7.1f}"
-                  + (f"  ({args.verify_top} candidates)" if key == "registration" else ""))
+            print(f"ms per query, {key:<12}: median {np.median(values):7.1f}  mean {np.mean(values):7.1f}"
+                  + (f"  ({args.verify_top} candidates)" if key == "verify" else ""))
     print(f"report: {report} (machine shared with other work: timings are noisy)")
 
 

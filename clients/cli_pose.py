@@ -17,6 +17,8 @@ from lidarplace.models.encoder import DEFAULT_ENCODER
 ENCODER_OPTION_HELP = ("How the database's encoder is built again, KEY=VALUE, e.g. checkpoint=FOLDER for one built "
                        "with --option checkpoint=FOLDER (repeatable).")
 
+VERIFY_TOP_HELP = "Of those, how many to register (default: the service's if the database keeps place scans, else 0)"
+
 # Torch, open3d and scikit-learn load only when a command runs, so `lidarplace --help` stays quick.
 
 
@@ -107,8 +109,8 @@ def _pose_model_of(database, pose_model: Path | None):
     return model
 
 
-def _check_verify_top(verify_top: int, top: int) -> None:
-    if verify_top > top:
+def _check_verify_top(verify_top: int | None, top: int) -> None:
+    if verify_top is not None and verify_top > top:
         raise UsageError(f"--verify-top {verify_top} exceeds --top {top}")
 
 
@@ -116,7 +118,7 @@ def locate_command(
     scan: Path = typer.Argument(..., help="Scan file (.bin, .pcd, .ply, .npy)."),
     db: Path = typer.Option(..., help="Database folder."),
     top: int = typer.Option(5, min=1, help="Places to return."),
-    verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
+    verify_top: int = typer.Option(None, min=0, help=VERIFY_TOP_HELP),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
     encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
     earlier: list[Path] = typer.Option([], help="An earlier scan of the same drive, for a pose model with a window "
@@ -126,26 +128,31 @@ def locate_command(
     times: Path = typer.Option(None, help="With --earlier: their times and then the query's, one per line (s, as a "
                                           "KITTI times.txt), checked to be increasing."),
 ) -> None:
-    """Print JSON with the top places, the verified poses and confidences, and the query's pose."""
+    """Print the service's answer as JSON: the top places, the verified and map-free poses, the timings."""
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.localisation.locate import database_encoder, locate, located_json
+    from lidarplace.localisation.locate import Localiser, database_encoder
     from lidarplace.scans.io import read_scan
     from lidarplace.scans.poses import read_kitti_poses, read_times
+    from lidarplace.service.answers import query_result
+    from lidarplace.timing import Stopwatch
 
     with _exit_on_bad_input():
         _check_verify_top(verify_top, top)
         if (odometry is not None or times is not None) and not earlier:
             raise UsageError("--odometry and --times are of --earlier scans; pass those too")
-        points = read_scan(scan).points
-        window = [read_scan(path).points for path in earlier]
+        watch = Stopwatch()
+        with watch.step("decode"):
+            points = read_scan(scan).points
+            window = [read_scan(path).points for path in earlier]
         poses = read_kitti_poses(odometry) if odometry is not None else None
         stamps = read_times(times) if times is not None else None
         with PlaceDatabase.open(db) as database:
-            model = _pose_model_of(database, pose_model)
-            encoder = database_encoder(database, encoder_options(encoder_option))
-            located = locate(database, encoder, points, top, verify_top, pose_model=model, earlier=window,
-                             odometry=poses, times=stamps)
-    typer.echo(json.dumps(located_json(located), indent=2))
+            localiser = Localiser(database, database_encoder(database, encoder_options(encoder_option)),
+                                  _pose_model_of(database, pose_model))
+            located = localiser.locate(points, top_n=top, verify_top=verify_top, earlier=window, odometry=poses,
+                                       times=stamps, stopwatch=watch)
+    answer = query_result(db.name, points, located, {**located.timings_ms, "total": watch.total_ms()})
+    typer.echo(answer.model_dump_json(indent=2))
 
 
 def _progress_bars():
@@ -175,6 +182,10 @@ def _progress_bars():
 METHODS = ("scene-coordinates", "apr")
 
 
+POSE_FIELDS_HELP = ("`lidarplace config show train-pose-scr` (or train-pose-apr) lists the fields, their defaults "
+                    "and what they do")
+
+
 def train_pose(
     sequences: list[Path] = typer.Option(..., help="Sequences of one map, with poses (repeatable)."),
     out: Path = typer.Option(..., help="Checkpoint folder: model.safetensors, scr.json or apr.json, validation.png "
@@ -186,33 +197,20 @@ def train_pose(
                                                          "(APR-BiCA's direct regression)."),
     preset: str = typer.Option("cpu", help="apr only: model sizes, cpu (trains in minutes on 2 cores) or paper "
                                            "(APR-BiCA's)."),
-    config: Path = typer.Option(None, help="JSON file of model config fields (ScrConfig or AprConfig) that replace "
-                                           "the defaults."),
-    sensor: str = typer.Option(None, help="Sensor profile of the map's scans (default: read from the data)."),
-    epochs: int = typer.Option(None, min=1, help="Passes over the training views (default: 14 for "
-                                                 "scene-coordinates, 80 for apr)."),
-    batch_size: int = typer.Option(16, min=2, help="Scans per step."),
-    learning_rate: float = typer.Option(None, help="Peak learning rate of the cosine schedule (default: 1e-3 for "
-                                                   "scene-coordinates, 3e-4 for apr)."),
-    weight_decay: float = typer.Option(None, help="Weight decay (default: 1e-4 for scene-coordinates, 0 for apr; "
-                                                  "APR-BiCA: 5e-4)."),
-    augment: bool = typer.Option(True, help="apr only: SSDA augmentation (virtual sensor motion with the matching "
-                                            "pose); scene-coordinates always trains on moved views."),
-    rft: float = typer.Option(0.0, help="apr only: RFT, share of each trajectory left out, as one random run, per "
-                                        "epoch (PELoc: 0.05)."),
-    kp_cl: float = typer.Option(0.0, min=0.0, help="scene-coordinates only: weight of PELoc's key-point contrastive "
-                                                   "loss on the cell features (the paper: 2; 0: off)."),
-    window: int = typer.Option(5, min=0, help="scene-coordinates only: also fit a window of this many scans of a "
-                                              "drive (the query and earlier ones, with their odometry) on the "
-                                              "validation session (0: none; docs/pose.md)."),
-    window_spacing: float = typer.Option(15.0, help="Metres of path between a window's scans."),
-    max_minutes: float = typer.Option(0.0, help="Stop after the epoch that ends past this many minutes (0: none)."),
-    device: str = typer.Option("cpu", help="torch device: cpu or cuda."),
+    config: Path = typer.Option(None, help="JSON (or TOML, named .toml) file of training config fields, the model's "
+                                           f"under model; {POSE_FIELDS_HELP}."),
+    assignments: list[str] = typer.Option([], "--set", help="FIELD=VALUE over the defaults (and the preset) and "
+                                                            "--config (repeatable; the value is JSON where it "
+                                                            "parses), e.g. epochs=14, max_minutes=50, device=cuda, "
+                                                            "contrastive_weight=2 (KP-CL), window_scans=0, "
+                                                            f"model.rings=16; {POSE_FIELDS_HELP}."),
+    sensor: str = typer.Option(None, help="Sensor profile of the map's scans, model.sensor (default: read from the "
+                                          "data)."),
     cache: Path = typer.Option(None, help="Folder of prepared frames (default DATA/cache/scr or DATA/cache/apr)."),
-    seed: int = typer.Option(0, help="Random seed."),
     db: Path = typer.Option(None, help="Also attach the trained model to this database."),
 ) -> None:
     """Train a map-free pose model on one map: it answers a scan's pose from the scan alone."""
+    from lidarplace.config import ConfigError, layered
     from lidarplace.scans.sensor_inference import infer_sensor
     from lidarplace.scans.sequence import open_sequence
     from lidarplace.training.pose_models import attach_to_database
@@ -220,35 +218,24 @@ def train_pose(
     with _exit_on_bad_input():
         if method not in METHODS:
             raise UsageError(f"--method {method!r}: expected one of {', '.join(METHODS)}")
-        fields = {}
-        if config is not None:
-            try:
-                fields = json.loads(config.read_text())
-            except json.JSONDecodeError as error:
-                raise UsageError(f"{config}: not JSON ({error})") from None
-        if sensor is None and "sensor" not in fields:
+        try:
+            given = layered(file=config, assignments=assignments)  # what the file and --set say, no defaults
+        except ConfigError as error:
+            raise UsageError(str(error)) from None
+        if sensor is None and "sensor" not in given.get("model", {}):
             found = {str(path): infer_sensor(open_sequence(path)) for path in sequences}
             if len(set(found.values())) > 1:
                 raise UsageError(f"the map's sequences come from different sensors ({found}); train one model "
                                  "per sensor")
             sensor = next(iter(found.values()))
         if sensor is not None:
-            fields["sensor"] = sensor
-        if learning_rate is not None and not learning_rate > 0:
-            raise UsageError(f"--learning-rate must be positive, got {learning_rate}")
-        budget = {key: value for key, value in {"epochs": epochs, "learning_rate": learning_rate,
-                                                 "weight_decay": weight_decay}.items() if value is not None}
-        budget.update(batch_size=batch_size, seed=seed, max_minutes=max_minutes, device=device)
+            given = layered(given, assignments={"model.sensor": sensor})
         progress, bars = _progress_bars()
         try:
             if method == "apr":
-                regressor, model = _train_apr(sequences, out, validation, preset, fields, budget, augment, rft,
-                                              cache, progress, config)
+                regressor, training = _train_apr(sequences, out, validation, preset, given, cache, progress)
             else:
-                window_fields = {"window_scans": window, "window_spacing_m": window_spacing}
-                regressor, model = _train_scene_coordinates(sequences, out, validation, fields,
-                                                            {**budget, **window_fields}, kp_cl, cache, progress,
-                                                            config)
+                regressor, training = _train_scene_coordinates(sequences, out, validation, given, cache, progress)
         finally:
             for bar in bars.values():
                 bar.close()
@@ -261,33 +248,29 @@ def train_pose(
                 check_pose_model_fits(database, regressor)
             attached = str(attach_to_database(out, db))
     info = {key: value for key, value in regressor.info.items() if key != "history"}
-    typer.echo(json.dumps({"out": str(out), "method": method, "attached": attached, "sensor": model.sensor, **info}))
+    typer.echo(json.dumps({"out": str(out), "method": method, "attached": attached, "sensor": training.model.sensor,
+                           **info}))
 
 
-def _train_apr(sequences, out, validation, preset, fields, budget, augment, rft, cache, progress, config):
+def _train_apr(sequences, out, validation, preset, given, cache, progress):
+    from lidarplace.config import merge
     from lidarplace.models.apr_config import preset as apr_preset
     from lidarplace.training.apr import TrainingConfig, train_pose_model
 
-    try:
-        model = apr_preset(preset, **fields)
-    except TypeError as error:
-        raise UsageError(f"{config}: {error}; expected fields of AprConfig") from None
-    training = TrainingConfig(**budget, augment=augment, rft_ratio=rft, model=model)
-    return train_pose_model(sequences, out, training, validation, cache, progress), model
+    base = TrainingConfig(model=apr_preset(preset)).model_dump()  # the preset's sizes, under the file and --set
+    training = TrainingConfig.model_validate(merge(base, given))
+    return train_pose_model(sequences, out, training, validation, cache, progress), training
 
 
-def _train_scene_coordinates(sequences, out, validation, fields, budget, kp_cl, cache, progress, config):
-    from lidarplace.models.scene_coordinates import KP_CL_DIM, ScrConfig
+def _train_scene_coordinates(sequences, out, validation, given, cache, progress):
+    from lidarplace.models.scene_coordinates import KP_CL_DIM
     from lidarplace.training.scene_coordinates import ScrTrainingConfig, train_scene_coordinates
 
-    if kp_cl:
-        fields = {"contrastive_dim": KP_CL_DIM, **fields}
-    try:
-        model = ScrConfig.from_dict(fields)
-    except TypeError as error:
-        raise UsageError(f"{config}: {error}; expected fields of ScrConfig") from None
-    training = ScrTrainingConfig(**budget, contrastive_weight=kp_cl, model=model)
-    return train_scene_coordinates(sequences, out, training, validation, cache, progress), model
+    model = given.get("model", {})
+    if given.get("contrastive_weight") and "contrastive_dim" not in model:  # KP-CL's projection, unless given
+        model = {"contrastive_dim": KP_CL_DIM, **model}
+    training = ScrTrainingConfig.model_validate({**given, "model": model})
+    return train_scene_coordinates(sequences, out, training, validation, cache, progress), training
 
 
 def loops(
@@ -331,14 +314,14 @@ def evaluate_pose(
     out: Path = typer.Option(..., help="Report folder: pose_report.json, pose_errors.png, trajectory.png."),
     every: int = typer.Option(1, min=1, help="Use every K-th frame."),
     top: int = typer.Option(5, min=1, help="Places retrieved per query."),
-    verify_top: int = typer.Option(3, min=0, help="Of those, how many to register."),
+    verify_top: int = typer.Option(None, min=0, help=VERIFY_TOP_HELP),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
     encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
 ) -> None:
     """Protocol `pose`: position and orientation errors of the verified and APR poses over a query session."""
     from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.localisation.locate import database_encoder, locate_sequence
+    from lidarplace.localisation.locate import Localiser, database_encoder
     from lidarplace.scans.sequence import open_sequence
 
     with _exit_on_bad_input():
@@ -349,9 +332,9 @@ def evaluate_pose(
         frames = list(range(0, len(query), every))
         bar, advance = _bar("evaluate-pose")
         with bar, PlaceDatabase.open(db) as database:
-            model = _pose_model_of(database, pose_model)
-            located = locate_sequence(database, database_encoder(database, encoder_options(encoder_option)), query,
-                                      frames, advance, k=top, verify_top=verify_top, pose_model=model)
+            localiser = Localiser(database, database_encoder(database, encoder_options(encoder_option)),
+                                  _pose_model_of(database, pose_model))
+            located = localiser.locate_sequence(query, frames, advance, top_n=top, verify_top=verify_top)
         estimates, top1 = estimates_from_located(located)
         truth = query.poses[frames]
         result = evaluate_poses(truth, estimates, top1)

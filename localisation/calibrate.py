@@ -22,7 +22,7 @@ import numpy as np
 from sklearn.linear_model import LogisticRegression
 
 from lidarplace.index.database import PlaceDatabase
-from lidarplace.localisation.locate import Located, database_encoder, locate_sequence
+from lidarplace.localisation.locate import Localiser, Located, database_encoder
 from lidarplace.localisation.place_scans import PlaceScans
 from lidarplace.localisation.verify import Calibration, RegistrationConfig, Verification, verify
 from lidarplace.scans.poses import pose_errors
@@ -137,9 +137,9 @@ def calibrate_database(database_path: str | Path, sequence_path: str | Path, tar
         raise CalibrationError(f"{sequence_path}: has no poses; calibration needs ground truth")
     frames = list(range(0, len(sequence), every))
     with PlaceDatabase.open(database_path) as database:
-        located = locate_sequence(database, database_encoder(database, encoder_options), sequence, frames,
-                                  progress=progress, k=k, verify_top=verify_top, calibration=Calibration(),
-                                  config=config)
+        localiser = Localiser(database, database_encoder(database, encoder_options), calibration=Calibration(),
+                              registration=config)
+        located = localiser.locate_sequence(sequence, frames, progress, top_n=k, verify_top=verify_top)
     located = with_hard_negatives(located, sequence, frames, PlaceScans(database_path), tolerance, config)
     calibration = fit_calibration(calibration_samples(located, sequence.poses[frames], tolerance, config),
                                   target_precision)

@@ -30,6 +30,10 @@ DEFAULT_VOXEL = 0.25
 DEFAULT_MAX_RANGE = 80.0
 
 
+class MissingPlaceScan(DatabaseError):
+    """A place to register has neither a stored copy of its scan nor a readable source file."""
+
+
 def downsample(points: np.ndarray, voxel_size: float = DEFAULT_VOXEL, max_range: float = DEFAULT_MAX_RANGE
                ) -> np.ndarray:
     """The x, y, z of a cloud within `max_range`, replaced by voxel means: what registration works on."""
@@ -71,10 +75,10 @@ class PlaceScans:
         if path.is_file():
             return load_npy(path)
         if place.source is None or not Path(place.source).is_file():
-            raise DatabaseError(
+            raise MissingPlaceScan(
                 f"place ({place.session!r}, frame {place.frame}) has no stored scan copy and its source "
-                f"{place.source!r} is not a readable file; keep place scans (`lidarplace place-scans`) to register"
-            )
+                f"{place.source!r} is not a readable file; keep place scans (`lidarplace place-scans`) to register, "
+                "or register none (verify_top=0)")
         return downsample(read_scan(place.source).xyz, self.voxel_size or DEFAULT_VOXEL)
 
 

@@ -348,6 +348,8 @@ def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibrati
     `prior_yaws` (one per match, e.g. from an APR pose) is used where the match carries no yaw."""
     if prior_yaws is not None and len(prior_yaws) != len(matches):
         raise VerificationError(f"{len(prior_yaws)} prior yaws for {len(matches)} matches; expected one each")
+    if not matches:
+        return Verification([], calibration.calibrated)
     query = QueryRegistration(downsample(as_cloud(query, "query cloud"), scans.voxel_size or DEFAULT_VOXEL), config)
     candidates = []
     for i, match in enumerate(matches):

@@ -13,6 +13,9 @@ from pathlib import Path
 
 from lidarplace.index import PlaceDatabase
 from lidarplace.index.database import SQLITE, read_manifest, sqlite_inode
+from lidarplace.localisation.locate import Localiser
+from lidarplace.localisation.place_scans import FOLDER as PLACE_SCANS_FOLDER
+from lidarplace.localisation.verify import CALIBRATION_FILE
 from lidarplace.models.encoder import Encoder
 from lidarplace.models.pose_common import PoseModelError
 from lidarplace.service.batching import EncodeBatcher
@@ -34,9 +37,9 @@ class _Handle:
     retired: bool = False
 
 
-def _folder_stamp(folder: Path) -> tuple[int, int] | None:
+def _stamp(path: Path) -> tuple[int, int] | None:
     try:
-        status = folder.stat()
+        status = path.stat()
     except FileNotFoundError:
         return None
     return status.st_ino, status.st_mtime_ns
@@ -56,6 +59,7 @@ class Databases:
         self._readers: dict[str, _Handle] = {}
         self._batchers: dict[str, EncodeBatcher] = {}
         self._pose_models: dict[str, tuple] = {}  # name -> (folder stamp, the database's pose model or None)
+        self._localisers: dict[str, tuple] = {}  # name -> (what it was built from, the Localiser)
         self._write_locks: dict[str, threading.Lock] = {}
 
     def path(self, name: str) -> Path:
@@ -151,7 +155,7 @@ class Databases:
         when its folder changes."""
         folder = database.path / POSE_MODEL_FOLDER
         while True:
-            stamp = _folder_stamp(folder)
+            stamp = _stamp(folder)
             with self._mutex:
                 cached = self._pose_models.get(name)
                 if cached is not None and cached[0] == stamp:
@@ -159,12 +163,28 @@ class Databases:
             try:
                 model = None if stamp is None else _load_pose_model(folder)
             except PoseModelError:
-                if _folder_stamp(folder) != stamp:  # replaced while it was read: read the new one
+                if _stamp(folder) != stamp:  # replaced while it was read: read the new one
                     continue
                 raise
             with self._mutex:
                 self._pose_models[name] = (stamp, model)
             return model
+
+    def localiser(self, name: str, database: PlaceDatabase) -> Localiser:
+        """What answers the queries of `database` (a handle of `reading`), built again when the handle, its pose
+        model, its calibration or its place scans change."""
+        pose_model = self.pose_model(name, database)
+        made_of = (database, pose_model, _stamp(database.path / CALIBRATION_FILE),
+                   _stamp(database.path / PLACE_SCANS_FOLDER / "manifest.json"))
+        with self._mutex:
+            cached = self._localisers.get(name)
+        if cached is not None and all(a is b or a == b for a, b in zip(cached[0], made_of, strict=True)):
+            return cached[1]
+        batcher = self.batcher(database)
+        localiser = Localiser(database, batcher.encoder, pose_model, describe=batcher.describe)
+        with self._mutex:
+            self._localisers[name] = (made_of, localiser)
+        return localiser
 
     def create(self, name: str, encoder_name: str, options: dict, settings: Settings, index: str = "faiss") -> None:
         path = self.path(name)
@@ -199,6 +219,7 @@ class Databases:
             path.rename(trash)  # gone for every reader at once
         with self._mutex:
             handle = self._readers.pop(name, None)
+            self._localisers.pop(name, None)
             if handle is not None:
                 self._retire(handle)
         shutil.rmtree(trash)
@@ -210,7 +231,7 @@ class Databases:
         with self._mutex:
             for handle in self._readers.values():
                 self._retire(handle)
-            self._readers = {}
+            self._readers, self._localisers = {}, {}
             batchers, self._batchers = list(self._batchers.values()), {}
         for batcher in batchers:
             batcher.close()

@@ -20,6 +20,9 @@ from lidarplace.index.errors import (
     WriterBusyError,
 )
 from lidarplace.index.milvus import MilvusError
+from lidarplace.localisation.locate import PoseMethodError
+from lidarplace.localisation.place_scans import MissingPlaceScan
+from lidarplace.localisation.verify import VerificationError
 from lidarplace.models.encoder import EncoderError
 from lidarplace.models.pose_common import PoseModelError, WindowError
 from lidarplace.scans.errors import InputError
@@ -89,9 +92,12 @@ TRANSLATED: list[tuple[type[Exception], type[ApiError]]] = [
     (EncoderMismatchError, Conflict),
     (RankingMismatchError, Conflict),
     (WriterBusyError, Conflict),
+    (PoseMethodError, Conflict),
+    (MissingPlaceScan, Conflict),
+    (VerificationError, Conflict),
+    (WindowError, Unprocessable),  # before PoseModelError, its base
+    (PoseModelError, MalformedScan),  # a scan the database's pose model cannot take
     (InputError, MalformedScan),
-    (WindowError, Unprocessable),
-    (PoseModelError, MalformedScan),
     (PlaceError, Unprocessable),
     (EncoderError, Unprocessable),
     (ProtocolError, Unprocessable),

@@ -143,7 +143,7 @@ def test_a_database_built_from_a_checkpoint_is_located_with_its_encoder_option(s
     located = runner.invoke(app, ["locate", str(scan), "--db", str(tmp_path / "db"), "--verify-top", "0",
                                   "--encoder-option", f"checkpoint={tmp_path / 'ckpt'}"])
     assert located.exit_code == 0, located.output
-    assert json.loads(located.stdout)["places"][0]["frame"] == 100
+    assert json.loads(located.stdout)["matches"][0]["frame"] == 100
 
 
 def test_a_narrow_sensor_gives_the_encoder_its_field_of_view(sequence, tmp_path):

@@ -20,7 +20,7 @@ from lidarplace.localisation.calibrate import (
     calibrate_database,
     fit_calibration,
 )
-from lidarplace.localisation.locate import database_encoder, locate, nearest_first
+from lidarplace.localisation.locate import Localiser, database_encoder, nearest_first
 from lidarplace.localisation.place_scans import keep_place_scans
 from lidarplace.localisation.verify import Calibration
 from lidarplace.models.scancontext import ScanContext
@@ -104,9 +104,9 @@ def test_loops_and_calibration_refuse_bad_input(world, tmp_path):
 
 def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     root, _ = world
-    (tmp_path / "tiny.json").write_text(json.dumps(TINY_SCR))
+    (tmp_path / "tiny.json").write_text(json.dumps({"model": TINY_SCR}))
     result = runner.invoke(app, ["train-pose", "--sequences", str(root / "sim" / "00"), "--out", str(tmp_path / "apr"),
-                                 "--epochs", "1", "--batch-size", "8", "--cache", str(tmp_path / "cache"),
+                                 "--set", "epochs=1", "--set", "batch_size=8", "--cache", str(tmp_path / "cache"),
                                  "--validation", str(root / "sim" / "01"), "--config", str(tmp_path / "tiny.json")])
     assert result.exit_code == 0, result.output
     query = open_sequence(root / "sim" / "01")
@@ -152,9 +152,9 @@ def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
     map_poses[:, 0, 3] += 5000.0  # the same drive, 5 km away
     write_sequence(tmp_path / "far", [scan.points for scan in open_sequence(root / "sim" / "00")][:8],
                    map_poses[:8], np.arange(8) * 0.1)
-    (tmp_path / "tiny.json").write_text(json.dumps(TINY_SCR))
+    (tmp_path / "tiny.json").write_text(json.dumps({"model": TINY_SCR}))
     result = runner.invoke(app, ["train-pose", "--sequences", str(tmp_path / "far"), "--out", str(tmp_path / "apr"),
-                                 "--epochs", "1", "--batch-size", "4", "--cache", str(tmp_path / "cache"),
+                                 "--set", "epochs=1", "--set", "batch_size=4", "--cache", str(tmp_path / "cache"),
                                  "--sensor", "hdl32", "--config", str(tmp_path / "tiny.json")])
     assert result.exit_code == 0, result.output
     query = open_sequence(root / "sim" / "01").frames[4]
@@ -162,7 +162,7 @@ def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
     assert result.exit_code == 2 and "trained on a map around (5" in result.output and "places lie outside" in \
         result.output
     result = runner.invoke(app, ["train-pose", "--sequences", str(tmp_path / "far"), "--out", str(tmp_path / "apr"),
-                                 "--epochs", "1", "--batch-size", "4", "--cache", str(tmp_path / "cache"),
+                                 "--set", "epochs=1", "--set", "batch_size=4", "--cache", str(tmp_path / "cache"),
                                  "--sensor", "hdl32", "--config", str(tmp_path / "tiny.json"),
                                  "--db", str(root / "db")])
     assert result.exit_code == 2 and "trained on a map around (5" in result.output  # the run was there: resumed
@@ -171,22 +171,24 @@ def test_a_pose_model_of_another_map_is_refused(world, tmp_path):
 
 def test_places_near_the_apr_pose_are_the_ones_within_its_radius(world):
     from lidarplace.index.database import PlaceDatabase
-    from lidarplace.localisation.locate import APR_SEARCH_RADIUS, _near_apr
+    from lidarplace.localisation.locate import Localiser
 
     root, _ = world
     query = open_sequence(root / "sim" / "01")
     with PlaceDatabase.open(root / "db") as database:
         encoder = database_encoder(database)
+        localiser = Localiser(database, encoder)
         description = encoder.describe(query.read(10).points)
-        near = _near_apr(database, encoder, description, query.poses[10], None, set())
+        near = localiser._near_apr(description, query.poses[10], None, set())
         assert len(near) == 2
         for match in near:
-            assert np.linalg.norm(match.place.pose[:2, 3] - query.poses[10][:2, 3]) <= APR_SEARCH_RADIUS
-        again = _near_apr(database, encoder, description, query.poses[10], None, {near[0].id})
+            assert np.linalg.norm(match.place.pose[:2, 3] - query.poses[10][:2, 3]) <= \
+                localiser.config.apr_search_radius
+        again = localiser._near_apr(description, query.poses[10], None, {near[0].id})
         assert near[0].id not in {m.id for m in again}  # a place registered already is not registered again
         far = query.poses[10].copy()
         far[0, 3] += 1000.0
-        assert _near_apr(database, encoder, description, far, None, set()) == []
+        assert localiser._near_apr(description, far, None, set()) == []
 
 
 def test_places_are_ranked_nearest_the_verified_pose(world):
@@ -197,7 +199,8 @@ def test_places_are_ranked_nearest_the_verified_pose(world):
     frames = range(0, len(query), 3)
     with PlaceDatabase.open(root / "db") as database:
         encoder = database_encoder(database)
-        answers = [locate(database, encoder, query.read(frame).points, k=5) for frame in frames]
+        localiser = Localiser(database, encoder)
+        answers = [localiser.locate(query.read(frame).points, top_n=5, verify_top=3) for frame in frames]
     pose_ranked = [a for a in answers if a.ranked_by == "pose"]
     assert len(pose_ranked) > len(answers) // 2
     top_metres, best_metres = [], []

@@ -16,7 +16,7 @@ from test_service_support import street_scan, write_street
 from lidarplace.index import PlaceDatabase
 from lidarplace.localisation.place_scans import PlaceScans
 from lidarplace.models.encoder import get_encoder
-from lidarplace.scans.io import write_pcd
+from lidarplace.scans.io import read_scan, write_pcd
 from lidarplace.service.app import create_app
 from lidarplace.service.auth import create_api_key, hash_key
 from lidarplace.service.settings import Settings
@@ -99,7 +99,7 @@ def test_query_returns_the_scan_itself_first_with_pose_and_timings(filled, real_
     assert best["frame"] == 198 and best["distance"] < 1e-5 and abs(best["yaw_deg"]) < 1e-6
     assert best["pose"][0][3] == 198 and best["timestamp"] == pytest.approx(19.8)
     assert result["matches"][1]["frame"] == 199  # the next frame, 1 m on
-    assert set(result["timings_ms"]) == {"decode", "preprocess", "encode", "search", "verify", "total"}
+    assert set(result["timings_ms"]) == {"decode", "encode", "search", "verify", "total"}
     assert result["points"] > 100_000 or result["points"] == pytest.approx(len(body) / 16, rel=0.01)
     assert result["pose_estimates"] == {"apr": None, "verified": None}
     assert result["preview"] is None
@@ -380,6 +380,34 @@ def test_metrics(filled, real_data):
     assert 'lidarplace_request_seconds_count{method="POST",route="/v1/databases/{name}/query"} 1.0' in text
     assert 'lidarplace_database_places{database="k"} 4.0' in text
     assert "lidarplace_job_queue_depth 0.0" in text
+
+
+def key_paths(value, path=""):
+    """Every key path of a JSON value (list items under [i])."""
+    if isinstance(value, dict):
+        return {path} | {p for key, item in value.items() for p in key_paths(item, f"{path}.{key}")}
+    if isinstance(value, list):
+        return {path} | {p for i, item in enumerate(value) for p in key_paths(item, f"{path}[{i}]")}
+    return {path}
+
+
+def test_lidarplace_locate_prints_the_answer_the_service_sends(filled, real_data):
+    from typer.testing import CliRunner
+
+    from lidarplace.clients.cli import app
+
+    kept = PlaceScans(filled.data / "databases/k")
+    for frame in (94, 95, 198, 199):  # copies for registration, as a database built with the defaults keeps
+        kept.save("00", frame, read_scan(real_data / f"kitti00/{frame:06d}.bin").xyz)
+    scan = real_data / "kitti00/000095.bin"
+    sent = filled.post("/v1/databases/k/query", content=scan.read_bytes()).json()
+    printed = CliRunner().invoke(app, ["locate", str(scan), "--db", str(filled.data / "databases/k")])
+    assert printed.exit_code == 0, printed.output
+    answer = json.loads(printed.stdout)
+    assert key_paths(answer) == key_paths(sent)
+    assert sent["pose_estimates"]["verified"] is not None
+    assert [m["id"] for m in answer["matches"]] == [m["id"] for m in sent["matches"]]
+    assert np.allclose(answer["pose_estimates"]["verified"]["pose"], sent["pose_estimates"]["verified"]["pose"])
 
 
 def test_verified_pose_where_the_database_keeps_place_scans(service, real_data):

@@ -6,6 +6,7 @@ import numpy as np
 from fastapi import Request
 
 from lidarplace.index import Place
+from lidarplace.service.answers import pose_list
 from lidarplace.service.databases import Databases
 from lidarplace.service.errors import Unprocessable
 from lidarplace.service.schemas import PlaceInfo
@@ -18,10 +19,6 @@ def settings_of(request: Request) -> Settings:
 
 def databases_of(request: Request) -> Databases:
     return request.app.state.databases
-
-
-def pose_list(pose: np.ndarray | None) -> list[list[float]] | None:
-    return None if pose is None else np.asarray(pose, dtype=float).tolist()
 
 
 def place_info(place: Place) -> PlaceInfo:

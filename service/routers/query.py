@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
-import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -14,24 +12,22 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 
-from lidarplace.index import DatabaseError, PlaceFilter
-from lidarplace.localisation.locate import POSE_METHODS, check_pose_method, check_window, locate, window_poses
-from lidarplace.localisation.place_scans import PlaceScans
-from lidarplace.localisation.verify import VerificationError
-from lidarplace.models.apr_config import AprError
+from lidarplace.index import PlaceFilter
+from lidarplace.localisation.locate import DEFAULT_VERIFY_TOP, POSE_METHODS, Localiser
 from lidarplace.scans.poses import from_rows
+from lidarplace.service.answers import query_result
 from lidarplace.service.auth import require_read
-from lidarplace.service.errors import Conflict, MalformedScan, Unprocessable
-from lidarplace.service.routers.common import databases_of, pose_list, settings_of
+from lidarplace.service.errors import MalformedScan, Unprocessable
+from lidarplace.service.routers.common import databases_of, settings_of
 from lidarplace.service.routers.places import SCAN_BODY
 from lidarplace.service.scans import decode_body, scan_format
-from lidarplace.service.schemas import Match, PoseEstimate, PoseEstimates, QueryResult, Verification
+from lidarplace.service.schemas import QueryResult
+from lidarplace.timing import Stopwatch
 
 MAX_PREVIEW = 20_000
 MAX_WINDOW_SCANS = 16  # files of a multipart query: the query scan and earlier ones
 
 router = APIRouter(prefix="/v1/databases/{name}", tags=["query"])
-DEFAULT_VERIFY_TOP = 1  # registration takes about a second a candidate on 2 busy cores
 QUERY_BODY = {"requestBody": {
     "description": "One scan; or, for a pose model with a window, a multipart body of the scan, earlier scans of the "
                    "same drive (oldest first) and their odometry.", "required": True,
@@ -71,7 +67,8 @@ async def query(
     near_y: float | None = Query(None, allow_inf_nan=False, description="Prior position y (m, world frame)."),
     radius: float | None = Query(None, gt=0, allow_inf_nan=False, description="Prior radius (m, 2-D)."),
     verify_top: int | None = Query(None, ge=0, le=10, description="Top places registered to estimate the query's "
-                                   "pose; default 1 where the database keeps place scans, else 0 (no pose)."),
+                                   f"pose (at most top_n); default {DEFAULT_VERIFY_TOP} where the database keeps "
+                                   "place scans, else 0 (no verified pose)."),
     preview: int = Query(0, ge=0, le=MAX_PREVIEW, description="Also return the sensor-frame x, y of this many of "
                          "the scan's points, evenly drawn (for drawing it; 0: none)."),
     pose_method: Literal[POSE_METHODS] | None = Query(None, description="The kind of pose model the map-free pose "
@@ -91,21 +88,9 @@ async def query(
     else:
         window = ScanWindowParts([(await request.body(), scan_format(format, content_type), "query scan")], None)
     with databases.reading(name) as database:
-        batcher = databases.batcher(database)
-        if verify_top is None:
-            verify_top = DEFAULT_VERIFY_TOP if PlaceScans(database.path).voxel_size is not None else 0
-        pose_model = databases.pose_model(name, database)
-        try:
-            check_pose_method(pose_model, pose_method)
-        except AprError as error:
-            raise Conflict(f"database {name!r}: {error}") from None
-        if len(window.scans) > 1:
-            try:
-                check_window(pose_model, len(window.scans), window.times)
-            except AprError as error:
-                raise Unprocessable(f"database {name!r}: {error}") from None
-        return await run_in_threadpool(_answer, name, database, batcher, window, settings, top_n, where,
-                                       min(verify_top, top_n), pose_model, preview)
+        localiser = databases.localiser(name, database)
+        return await run_in_threadpool(_answer, name, localiser, window, settings, top_n, where, verify_top,
+                                       pose_method, preview)
 
 
 @dataclass
@@ -133,107 +118,31 @@ async def _window_parts(request: Request, format: str | None) -> ScanWindowParts
         raise MalformedScan("a multipart query takes one file part named 'scan' and files named 'earlier'")
     scans = [(await part.read(), scan_format(format, part.content_type), f"{key} {part.filename or ''}".strip())
              for key, part in files]
-    odometry = form.get("odometry")
-    if len(scans) > 1:
-        if odometry is None:
-            raise Unprocessable("earlier scans need their poses: a part 'odometry', one pose per scan (earlier ones "
-                                "first, the query's last) in any one frame")
-        try:
-            odometry = np.asarray(json.loads(odometry), np.float64)
-            if odometry.shape[1:] == (12,):  # KITTI lines
-                odometry = from_rows(odometry)
-            window_poses(odometry, len(scans))  # refuses what is not one rigid pose per scan
-        except (ValueError, TypeError, AprError) as error:
-            raise Unprocessable(f"odometry: {error}; expected a JSON list of {len(scans)} poses (4x4 or 12 values)") \
-                from None
-    times = form.get("times")
-    if times is not None:
-        if len(scans) == 1:
-            raise Unprocessable("times order the scans of a window; with the query scan alone, send none")
-        try:
-            times = np.asarray(json.loads(times), np.float64)
-        except (ValueError, TypeError) as error:
-            raise Unprocessable(f"times: {error}; expected a JSON list of {len(scans)} numbers (seconds, the "
-                                "earlier scans' first)") from None
-    return ScanWindowParts(scans, odometry if len(scans) > 1 else None, times)
+    return ScanWindowParts(scans, _json_array(form.get("odometry"), "odometry", len(scans), "poses (4x4 or 12 "
+                                              "values)"),
+                           _json_array(form.get("times"), "times", len(scans), "numbers (seconds, the earlier scans' "
+                                       "first)"))
 
 
-def _verified(located) -> PoseEstimate | None:
-    best = located.verification.best
-    if best is None or best.world_T_query is None:
+def _json_array(text: str | None, part: str, scans: int, expected: str) -> np.ndarray | None:
+    """A JSON part as a float array; odometry in KITTI lines becomes 4x4 poses."""
+    if text is None:
         return None
-    method = "registration, " + ("calibrated" if located.verification.calibrated else "uncalibrated fitness and peak")
-    if located.pose_source == "verified_near_apr":
-        method = f"{method}, against a place near the APR pose"
-    return PoseEstimate(pose=pose_list(best.world_T_query), confidence=best.confidence, method=method,
-                        reference_id=best.match.id)
+    try:
+        array = np.asarray(json.loads(text), np.float64)
+        return from_rows(array) if part == "odometry" and array.shape[1:] == (12,) else array
+    except (ValueError, TypeError) as error:
+        raise Unprocessable(f"{part}: {error}; expected a JSON list of {scans} {expected}") from None
 
 
-def _apr(located) -> PoseEstimate | None:
-    if located.apr_pose is None:
-        return None
-    window = f", window of {located.apr_scans} scans" if located.apr_scans > 1 else ""
-    return PoseEstimate(pose=pose_list(located.apr_pose), confidence=located.apr_confidence,
-                        method=f"{located.apr_method}{window}, "
-                               f"{'calibrated' if located.apr_calibrated else 'uncalibrated'}")
-
-
-def _verification(candidate) -> Verification | None:
-    if candidate is None:
-        return None
-    registration = candidate.registration
-    return Verification(confidence=candidate.confidence, verified=candidate.verified, fitness=registration.fitness,
-                        peak=registration.peak, inlier_rmse_m=registration.inlier_rmse,
-                        world_T_query=pose_list(candidate.world_T_query))
-
-
-def _answer(name, database, batcher, window: ScanWindowParts, settings, top_n, where, verify_top, pose_model,
-            preview) -> QueryResult:
+def _answer(name: str, localiser: Localiser, window: ScanWindowParts, settings, top_n: int, where, verify_top,
+            pose_method, preview: int) -> QueryResult:
     faiss.omp_set_num_threads(settings.search_threads)  # OpenMP's thread count is per calling thread
-    clock = [time.perf_counter()]
-
-    def lap() -> float:
-        clock.append(time.perf_counter())
-        return 1e3 * (clock[-1] - clock[-2])
-
-    timings = {}
-    *earlier, scan = [decode_body(data, chosen, settings.max_points, source) for data, chosen, source in window.scans]
-    timings["decode"] = lap()
-    points = np.ascontiguousarray(scan.points)  # finite float32 already; encoders crop and voxelise themselves
-    timings["preprocess"] = lap()
-    description = batcher.describe(points)
-    timings["encode"] = lap()
-    if verify_top or pose_model is not None:
-        try:
-            located = locate(database, batcher.encoder, points, k=top_n, verify_top=verify_top, where=where,
-                             pose_model=pose_model, description=description, earlier=[s.points for s in earlier],
-                             odometry=window.odometry)
-        except (DatabaseError, VerificationError) as error:
-            raise Conflict(f"cannot verify the top places of database {name!r}: {error}; pass verify_top=0 "
-                           "for places without a pose") from None
-        except AprError as error:
-            raise MalformedScan(f"database {name!r}'s pose model cannot use this scan: {error}") from None
-        lap()
-        seconds = located.seconds
-        timings.update(search=1e3 * seconds["search"], verify=1e3 * seconds["registration"])
-        if "apr" in seconds:
-            timings["apr"] = 1e3 * seconds["apr"]
-        found, ranked_by = located.matches, located.ranked_by
-        estimates = PoseEstimates(verified=_verified(located), apr=_apr(located))
-        checked = {c.match.id: c for c in located.verification.candidates}
-    else:
-        found = database.search_descriptions(batcher.encoder, [description], k=top_n, where=where)[0]
-        timings["search"] = lap()
-        estimates, checked, ranked_by = PoseEstimates(), {}, "descriptor"
-        timings["verify"] = 0.0
-    timings["total"] = 1e3 * (clock[-1] - clock[0])
-    matches = [
-        Match(rank=rank, id=m.place.id, session=m.place.session, frame=m.place.frame, timestamp=m.place.timestamp,
-              pose=pose_list(m.place.pose), source=m.place.source, score=m.score, distance=m.distance,
-              yaw_deg=None if m.yaw is None else math.degrees(m.yaw),
-              verification=_verification(checked.get(m.place.id)))
-        for rank, m in enumerate(found, start=1)
-    ]
-    drawn = points[::max(1, -(-len(points) // preview)), :2].round(2).tolist() if preview else None
-    return QueryResult(database=name, points=len(scan), matches=matches, ranked_by=ranked_by, pose_estimates=estimates,
-                       timings_ms=timings, preview=drawn)
+    watch = Stopwatch()
+    with watch.step("decode"):
+        *earlier, scan = [decode_body(data, chosen, settings.max_points, source)
+                          for data, chosen, source in window.scans]
+    located = localiser.locate(scan.points, top_n=top_n, verify_top=verify_top, where=where,
+                               earlier=[s.points for s in earlier], odometry=window.odometry, times=window.times,
+                               pose_method=pose_method, stopwatch=watch)
+    return query_result(name, scan.points, located, {**located.timings_ms, "total": watch.total_ms()}, preview)
