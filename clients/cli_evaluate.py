@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -11,7 +10,6 @@ import typer
 
 from lidarplace.clients.errors import INPUT_ERRORS, UsageError
 from lidarplace.clients.options import echo_warning, encoder_for_sensor, encoder_options
-from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.groundtruth import (
     GroundTruthError,
     across_sessions_truth,
@@ -19,10 +17,12 @@ from lidarplace.evaluation.groundtruth import (
     within_sequence_truth,
 )
 from lidarplace.evaluation.protocols import PRESETS, Protocol, ProtocolError, get_protocol, parse_overrides
-from lidarplace.evaluation.report import build_manifest, file_sha256, summary_lines, write_report
-from lidarplace.evaluation.retrieval import RetrievalError, Search
-from lidarplace.evaluation.scoring import EvaluationError, Session, evaluate_session_pairs, evaluate_within_sequence
+from lidarplace.evaluation.report import summary_lines
+from lidarplace.evaluation.retrieval import RetrievalError
+from lidarplace.evaluation.run import evaluate as run_evaluation
+from lidarplace.evaluation.scoring import EvaluationError
 from lidarplace.index.cluster import ClusterError
+from lidarplace.index.database import RERANK_CANDIDATES
 from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError
 from lidarplace.scans.poses import read_kitti_poses, read_times
 from lidarplace.scans.sequence import Sequence, SequenceError, open_sequence
@@ -110,28 +110,6 @@ def groundtruth(
         typer.echo(f"warning: {warning['message']}")
 
 
-def _load_descriptors(path: Path) -> np.ndarray:
-    try:
-        return np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as error:
-        raise UsageError(f"{path}: not a .npy descriptor array ({error})") from None
-
-
-def _score_within(sequence: Sequence, vectors: np.ndarray, protocol: Protocol, frame_period: float | None,
-                  search_for: Callable[[str, str], Search] | None) -> dict:
-    search = search_for(sequence.name, sequence.name) if search_for else None
-    times = _times(sequence.times, len(sequence), frame_period, sequence.path)
-    return evaluate_within_sequence(vectors, _poses(sequence), times, protocol, search)
-
-
-def _score_across(sequences: list[Sequence], vectors: list[np.ndarray], protocol: Protocol, one_pair: bool,
-                  search_for: Callable[[str, str], Search] | None) -> dict:
-    """The first sequence as database and the second as queries (one_pair), or every ordered pair."""
-    sessions = [Session(s.name, v, _poses(s)) for s, v in zip(sequences, vectors, strict=True)]
-    pair_search = (lambda db, query: search_for(db.name, query.name)) if search_for else None
-    return evaluate_session_pairs(sessions, protocol, [(0, 1)] if one_pair else None, pair_search)
-
-
 def evaluate(
     sequence: Path = typer.Option(None, help="One sequence: loop closure within it (kitti-logg3d, ...)."),
     db_sequence: Path = typer.Option(None, help="Database session, scored against --query-sequence."),
@@ -144,9 +122,11 @@ def evaluate(
     encoder_option: list[str] = typer.Option([], help="Encoder config field, KEY=VALUE (repeatable)."),
     sensor: str = typer.Option(None, help="With --encoder: the scans' sensor profile; one that sees less than "
                                "360 degrees (livox-avia) sets the encoder's fov_deg."),
-    rerank: bool = typer.Option(False, help="Rank by the encoder's own exact distance (ScanContext's "
-                                            "column-shift distance) over cosine candidates."),
-    candidates: int = typer.Option(10, min=1, help="Cosine candidates re-ranked with --rerank."),
+    rerank: bool = typer.Option(None, help="Rank by the encoder's own exact distance (ScanContext's column-shift "
+                                           "distance, bspr's match maps) over cosine candidates, or by cosine alone; "
+                                           "default: as a database built with the defaults ranks (re-ranked where "
+                                           "the encoder can)."),
+    candidates: int = typer.Option(RERANK_CANDIDATES, min=1, help="Cosine candidates re-ranked."),
     descriptors: Path = typer.Option(None, help="Descriptors of --sequence: .npy, one row per frame."),
     db_descriptors: Path = typer.Option(None, help="Descriptors of --db-sequence (.npy)."),
     query_descriptors: Path = typer.Option(None, help="Descriptors of --query-sequence (.npy)."),
@@ -180,29 +160,8 @@ def evaluate(
             raise UsageError(f"sessions need distinct folder names, got {[s.name for s in sequences]}")
         model = encoder_for_sensor(encoder, encoder_options(encoder_option), sensor,
                                    echo_warning) if encoder else None
-        if model is not None and rerank and not model.reranks:
-            raise UsageError(f"encoder {encoder!r} has no exact distance of its own; drop --rerank")
-        out.mkdir(parents=True, exist_ok=True)
-        if model is not None:
-            encoded = {s.name: encode_sequence(model, s, rerank, ray=ray, workers=ray_workers) for s in sequences}
-            vectors = [encoded[s.name][0] for s in sequences]
-            for s, vector in zip(sequences, vectors, strict=True):
-                np.save(out / f"descriptors_{s.name}.npy", vector)
-            source = {"encoder": model.identity, "rerank": rerank, "candidates": candidates if rerank else None,
-                      "saved": [f"descriptors_{s.name}.npy" for s in sequences]}
-        else:
-            vectors = [_load_descriptors(path) for path in files]
-            source = {"files": {str(path): file_sha256(path) for path in files}}
-        search_for = (lambda db, query: encoder_search(model, encoded[query], encoded[db], candidates)) \
-            if rerank else None
-        if sequence is not None:
-            result = _score_within(sequences[0], vectors[0], chosen, frame_period, search_for)
-        else:
-            result = _score_across(sequences, vectors, chosen, db_sequence is not None, search_for)
-        data = {"sequences": [{"path": str(s.path), "layout": s.layout, "frames": len(s)} for s in sequences]}
-        if sequence is not None:
-            data["times"] = "times.txt" if sequences[0].times is not None else f"every {frame_period} s"
-        write_report(out, result, build_manifest(chosen, data, source))
+        result = run_evaluation(chosen, sequences, out, model, files, rerank, candidates, all_pairs=bool(session),
+                                frame_period=frame_period, save_descriptors=True, ray=ray, workers=ray_workers)
     typer.echo(chosen.describe())
     for line in summary_lines(result):
         typer.echo(line)

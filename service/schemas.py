@@ -111,7 +111,8 @@ class QueryResult(BaseModel):
         "descriptor", description="The order of matches: by descriptor distance, or, once a registration verified "
         "the query's pose, nearest that pose first.")
     pose_estimates: PoseEstimates
-    timings_ms: dict[str, float] = Field(description="decode, preprocess, encode, search, verify, total.")
+    timings_ms: dict[str, float] = Field(description="Milliseconds of each step: decode, encode, search, apr (with a "
+                                                     "pose model), verify, and the total.")
     preview: list[list[float]] | None = Field(None, description="Sensor-frame (x, y) of some of the scan's points, "
                                               "where the query asked for a preview.")
 
@@ -144,8 +145,11 @@ class EvaluateParams(BaseModel):
     query_sequence: str | None = None
     encoder: str = DEFAULT_ENCODER
     options: dict[str, Any] = {}
-    rerank: bool = False
-    candidates: int = Field(10, ge=1, le=1000)
+    rerank: bool | None = Field(None, description="Rank by the encoder's own exact distance over cosine candidates "
+                                "(true) or by cosine alone (false); default: as a database built with the defaults "
+                                "ranks (re-ranked where the encoder can).")
+    candidates: int | None = Field(None, ge=1, le=1000, description="Cosine candidates re-ranked; default: as many as "
+                                                                    "a database query re-ranks.")
     frame_period: float | None = Field(None, gt=0, description="Seconds between frames without times.txt.")
 
 

@@ -63,8 +63,8 @@ def metrics(folder):
 
 def test_within_sequence_encoder_and_descriptor_forms_agree(sessions, tmp_path):
     sequence = sessions / "morning"
-    encoded = run("evaluate", "--sequence", sequence, "--encoder", "scancontext", "--protocol", "kitti-logg3d",
-                  "--out", tmp_path / "encoder")
+    encoded = run("evaluate", "--sequence", sequence, "--encoder", "scancontext", "--no-rerank", "--protocol",
+                  "kitti-logg3d", "--out", tmp_path / "encoder")
     assert encoded.exit_code == 0, encoded.output
     assert "recall@1" in encoded.output and "warning" not in encoded.output
     for name in ("report.json", "queries.csv", "pr_curve.png", "recall_at_n.png", "descriptors_morning.npy"):
@@ -103,6 +103,31 @@ def test_across_sessions_pair_and_every_pair(sessions, tmp_path):
     assert every.exit_code == 0, every.output
     assert len(metrics(tmp_path / "every")["pairs"]) == 2
     assert "mean over 2 pairs" in every.output
+
+
+def test_evaluate_with_defaults_scores_what_a_database_built_with_defaults_answers(sessions, tmp_path):
+    from lidarplace.index.database import PlaceDatabase
+    from lidarplace.localisation.locate import Localiser, database_encoder
+    from lidarplace.scans.sequence import open_sequence
+
+    done = run("evaluate", "--db-sequence", sessions / "morning", "--query-sequence", sessions / "evening",
+               "--protocol", "pnv", "--set", "num_recall=1", "--out", tmp_path / "eval")
+    assert done.exit_code == 0, done.output
+    built = run("build", "--sequence", sessions / "morning", "--db", tmp_path / "db")
+    assert built.exit_code == 0, built.output
+    with open(tmp_path / "eval" / "queries.csv") as stream:
+        scored = {int(row["query_id"]): int(row["top1_id"]) for row in csv.DictReader(stream)}
+    query = open_sequence(sessions / "evening")
+    with PlaceDatabase.open(tmp_path / "db") as database:
+        assert database.reranks and database.manifest["encoder"]["name"] == "bspr"
+        localiser = Localiser(database, database_encoder(database))
+        answered = {frame: localiser.locate(query.read(frame).points, top_n=1).matches[0].place.frame
+                    for frame in scored}
+    # the two laps pass the same poses, so frames k and k + 24 tie: compare the places' positions
+    positions = open_sequence(sessions / "morning").poses[:, :2, 3]
+    assert np.allclose(positions[list(answered.values())], positions[list(scored.values())])
+    report = json.loads((tmp_path / "eval" / "report.json").read_text())
+    assert report["manifest"]["descriptors"]["rerank"] is True
 
 
 def test_a_protocol_that_cannot_count_an_error_is_reported(tmp_path):

@@ -9,21 +9,19 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 from pydantic import BaseModel
 
-from lidarplace.evaluation.encoding import encode_sequence
 from lidarplace.evaluation.protocols import get_protocol
-from lidarplace.evaluation.report import build_manifest, summary_lines, write_report
-from lidarplace.evaluation.retrieval import rerank_search
-from lidarplace.evaluation.scoring import EvaluationError, evaluate_across_sessions, evaluate_within_sequence
+from lidarplace.evaluation.report import summary_lines
+from lidarplace.evaluation.run import evaluate
+from lidarplace.evaluation.scoring import EvaluationError
 from lidarplace.index.build import build_database
 from lidarplace.index.database import read_manifest
 from lidarplace.index.errors import DatabaseNotFoundError
 from lidarplace.localisation.place_scans import keep_place_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, Encoder
 from lidarplace.models.learned import BUNDLED
-from lidarplace.scans.sequence import Sequence, open_sequence
+from lidarplace.scans.sequence import open_sequence
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
 from lidarplace.service.errors import Conflict
 from lidarplace.service.jobs.paths import confined
@@ -91,56 +89,18 @@ def run_build(params: BuildParams, context: Context) -> dict:
     return {"database": params.database, **asdict(result), "place_scans_kept": kept}
 
 
-def _times(sequence: Sequence, frame_period: float | None) -> np.ndarray:
-    if sequence.times is not None:
-        return sequence.times
-    if frame_period is None:
-        raise EvaluationError(f"{sequence.name}: the sequence has no times.txt; give frame_period (seconds)")
-    return np.arange(len(sequence)) * frame_period
-
-
-def _poses(sequence: Sequence) -> np.ndarray:
-    if sequence.poses is None:
-        raise EvaluationError(f"{sequence.name}: the sequence has no poses; ground truth needs one per frame")
-    return sequence.poses
-
-
 def run_evaluate(params: EvaluateParams, context: Context) -> dict:
     protocol = get_protocol(params.protocol, params.overrides)
-    within = protocol.kind == "within-sequence"
-    paths = evaluate_sequences(params)
-    if within != (params.sequence is not None):
-        raise EvaluationError(f"protocol {protocol.name!r} is {protocol.kind}: give "
-                              + ("sequence" if within else "db_sequence and query_sequence"))
-    sequences = [open_sequence(confined(path, context.settings.roots)) for path in paths]
-    encoder = new_encoder(params.encoder, params.options, context.settings)
-    if params.rerank and not encoder.reranks:
-        raise EvaluationError(f"encoder {params.encoder!r} has no exact distance of its own; set rerank false")
-    total, encoded = sum(len(s) for s in sequences), []
-    for sequence in sequences:
-        done = sum(len(s) for s in sequences[:len(encoded)])
-        encoded.append(encode_sequence(
-            encoder, sequence, params.rerank, progress=False, ray=context.settings.ray_address,
-            workers=context.settings.ray_workers, encoded=lambda n, done=done: context.progress(
-                0.95 * (done + n) / total, f"encoded {done + n} of {total} frames")))
-    (query_vectors, query_payloads), (db_vectors, db_payloads) = encoded[-1], encoded[0]
-    search = None
-    if params.rerank:
-        search = rerank_search(query_vectors, db_vectors, params.candidates,
-                               lambda row, rows: encoder.rerank(query_payloads[row], db_payloads[rows]).distances)
-    if within:
-        result = evaluate_within_sequence(db_vectors, _poses(sequences[0]),
-                                          _times(sequences[0], params.frame_period), protocol, search)
-    else:
-        result = evaluate_across_sessions(db_vectors, _poses(sequences[0]), query_vectors, _poses(sequences[1]),
-                                          protocol, search)
-    data = {"sequences": [{"path": str(s.path), "layout": s.layout, "frames": len(s)} for s in sequences]}
-    source = {"encoder": encoder.identity, "rerank": params.rerank,
-              "candidates": params.candidates if params.rerank else None}
-    written = write_report(context.artifacts, result, build_manifest(protocol, data, source))
+    sequences = [open_sequence(confined(path, context.settings.roots)) for path in evaluate_sequences(params)]
+    result = evaluate(protocol, sequences, context.artifacts, new_encoder(params.encoder, params.options,
+                                                                          context.settings),
+                      rerank=params.rerank, candidates=params.candidates, frame_period=params.frame_period,
+                      ray=context.settings.ray_address, workers=context.settings.ray_workers, progress=False,
+                      encoded=lambda done, total: context.progress(0.95 * done / total,
+                                                                   f"encoded {done} of {total} frames"))
     return {"protocol": protocol.name, "summary": summary_lines(result), "warnings": result["warnings"],
             "recall_at_1": result.get("recall_at_1"), "max_f1": result.get("max_f1"),
-            "artifacts": sorted(path.name for path in written.values())}
+            "artifacts": sorted(path.name for path in context.artifacts.iterdir())}
 
 
 def evaluate_sequences(params: EvaluateParams) -> list[str]:
