@@ -4,6 +4,7 @@ import typer
 
 from lidarplace.clients import (
     cli_build,
+    cli_config,
     cli_evaluate,
     cli_pose,
     cli_remote,
@@ -23,3 +24,4 @@ cli_evaluate.register(app)
 app.command()(cli_simulate.simulate)
 cli_pose.register(app)
 app.command()(cli_train.train)
+app.add_typer(cli_config.app, name="config")

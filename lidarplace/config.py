@@ -180,18 +180,19 @@ def layered(base: Mapping[str, Any] | BaseModel | None = None, file: str | Path 
     values = base.model_dump() if isinstance(base, BaseModel) else dict(base or {})
     values = apply_assignments(values, {})
     if file is not None:
-        values = _deep_merge(values, read_config_file(file))
-    values = _deep_merge(values, apply_assignments({}, {k: v for k, v in given.items() if v is not None}))
+        values = merge(values, read_config_file(file))
+    values = merge(values, apply_assignments({}, {k: v for k, v in given.items() if v is not None}))
     if not isinstance(assignments, Mapping):
         assignments = parse_assignments(assignments)
     return apply_assignments(values, assignments)
 
 
-def _deep_merge(values: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def merge(values: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """`values` with `over` laid on them, nested dicts key by key (a nested model's fields given in part)."""
     merged = dict(values)
     for key, value in over.items():
         if isinstance(value, Mapping) and isinstance(merged.get(key), dict):
-            merged[key] = _deep_merge(merged[key], value)
+            merged[key] = merge(merged[key], value)
         else:
             merged[key] = value
     return merged

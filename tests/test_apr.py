@@ -362,9 +362,9 @@ def test_train_pose_command(tmp_path):
 
     _map(tmp_path / "map", 4)
     sizes = {k: v for k, v in TINY.as_dict().items() if k != "sensor"}
-    (tmp_path / "tiny.json").write_text(json.dumps(sizes))
+    (tmp_path / "tiny.json").write_text(json.dumps({"model": sizes}))
     runner = CliRunner()
-    common = ["train-pose", "--sequences", str(tmp_path / "map"), "--epochs", "1", "--batch-size", "2",
+    common = ["train-pose", "--sequences", str(tmp_path / "map"), "--set", "epochs=1", "--set", "batch_size=2",
               "--method", "apr", "--config", str(tmp_path / "tiny.json"), "--cache", str(tmp_path / "cache")]
     result = runner.invoke(app, [*common, "--out", str(tmp_path / "apr")])
     assert result.exit_code == 0, result.output
@@ -372,7 +372,7 @@ def test_train_pose_command(tmp_path):
     assert answer["epochs"] == 1 and answer["sensor"] == "hdl64" and answer["method"] == "apr"  # sensor: from the
     # scans' elevations
     assert (tmp_path / "apr" / "model.safetensors").is_file()
-    (tmp_path / "bad.json").write_text(json.dumps({"layers": 3}))
+    (tmp_path / "bad.json").write_text(json.dumps({"model": {"layers": 3}}))
     result = runner.invoke(app, [*common[:-4], "--out", str(tmp_path / "x"), "--config", str(tmp_path / "bad.json"),
                                  "--sensor", "hdl64"])
     assert result.exit_code == 2 and "expected fields of AprConfig" in result.output

@@ -220,9 +220,10 @@ def test_train_pose_command_trains_with_kp_cl(tmp_path):
     from lidarplace.clients.cli import app
 
     _map(tmp_path / "map", 4)
-    (tmp_path / "tiny.json").write_text(json.dumps(TINY_SCR))
+    (tmp_path / "tiny.json").write_text(json.dumps({"model": TINY_SCR}))
     result = CliRunner().invoke(app, [
-        "train-pose", "--sequences", str(tmp_path / "map"), "--epochs", "1", "--batch-size", "2", "--kp-cl", "2",
+        "train-pose", "--sequences", str(tmp_path / "map"), "--set", "epochs=1", "--set", "batch_size=2", "--set",
+        "contrastive_weight=2",
         "--config", str(tmp_path / "tiny.json"), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "scr")])
     assert result.exit_code == 0, result.output
     meta = json.loads((tmp_path / "scr" / META).read_text())

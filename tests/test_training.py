@@ -221,15 +221,16 @@ def test_coarse_and_ordered_losses_add_to_the_first_step(world, tmp_path, weight
 def test_cli_train_and_bad_options(world, tmp_path):
     runner = CliRunner()
     common = ["train", "--encoder", "logpr", "--sequences", str(world), "--out", str(tmp_path / "ckpt"),
-              "--epochs", "1", "--steps-per-epoch", "1", "--batch-size", "4", "--preprocess", "points=128",
-              "--option", "width=16", "--option", "dim=16"]
+              "--set", "epochs=1", "--set", "steps_per_epoch=1", "--set", "batch_size=4",
+              "--set", "preprocess.points=128", "--set", "network.width=16", "--set", "network.dim=16"]
     result = runner.invoke(app, common)
     assert result.exit_code == 0, result.output
     assert get_encoder("logpr", checkpoint=tmp_path / "ckpt").dim == 16
-    for extra, message in ((["--loss", "contrastive"], "loss"), (["--negative-radius", "1"], "below the positive"),
-                           (["--coarse-negative-radius", "10"], "below the coarse-positive radius 25"),
-                           (["--option", "clusters=2"], "unknown logpr option"),
-                           (["--init", str(tmp_path / "ckpt"), "--preprocess", "points=64"],
+    for extra, message in ((["--set", "loss=contrastive"], "loss"),
+                           (["--set", "negative_radius=1"], "below the positive"),
+                           (["--set", "coarse_negative_radius=10"], "below the coarse-positive radius 25"),
+                           (["--set", "network.clusters=2"], "unknown logpr option"),
+                           (["--init", str(tmp_path / "ckpt"), "--set", "preprocess.points=64"],
                             "cannot change a trained logpr checkpoint")):
         bad = runner.invoke(app, common[:-6] + ["--out", str(tmp_path / "bad")] + extra)
         assert bad.exit_code == 2 and message in bad.output, bad.output

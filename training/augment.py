@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+from pydantic import Field
+
+from lidarplace.config import Config
 
 
-@dataclass(frozen=True)
-class Augmentation:
-    yaw: bool = True  # uniform yaw in [-pi, pi)
-    translation: float = 1.0  # metres, uniform in [-t, t] on x and y
-    jitter: float = 0.02  # metres, Gaussian per point
-    dropout: float = 0.1  # fraction of points dropped (at most)
-    flip: float = 0.25  # probability of mirroring y -> -y (and of x -> -x, independently)
+class Augmentation(Config):
+    """How `lidarplace train` moves and thins each prepared cloud (the config's `augmentation`)."""
+
+    yaw: bool = Field(True, description="a uniform yaw in [-pi, pi)")
+    translation: float = Field(1.0, description="metres, uniform in [-t, t] on x and y")
+    jitter: float = Field(0.02, description="metres, Gaussian per point")
+    dropout: float = Field(0.1, description="fraction of points dropped (at most)")
+    flip: float = Field(0.25, description="probability of mirroring y -> -y (and of x -> -x, independently)")
 
     def __call__(self, cloud: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         points = cloud[:, :3].astype(np.float32, copy=True)

@@ -31,7 +31,6 @@ the cosine alone); the checkpoint folder `out` then holds the last epoch, `out/b
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -258,7 +257,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
     periodic_maps = getattr(encoder, "fov_deg", 360.0) == 360  # match maps of a narrow view do not wrap around
     augmentation = config.augmentation
     if not periodic_maps and (augmentation.yaw or augmentation.flip):
-        augmentation = dataclasses.replace(augmentation, yaw=False, flip=0.0)
+        augmentation = augmentation.model_copy(update={"yaw": False, "flip": 0.0})
         log(f"a {encoder.fov_deg:g} degree field of view: no random yaw or flips (they would turn the view away "
             "from the scan's points)")
 
