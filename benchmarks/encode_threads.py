@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.service.threads import OPENMP_DEFAULTS
 
 CASES = ("main", "second thread", "second thread, service policy")
@@ -61,6 +62,7 @@ def run_case(case: str, threads: int, repeats: int) -> float:
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=15)

@@ -37,6 +37,7 @@ from lidarplace.evaluation.encoding import encode_sequence, encoder_search
 from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.scoring import evaluate_within_sequence
 from lidarplace.index.database import RERANK_CANDIDATES
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.encoder import get_encoder
 from lidarplace.models.learned import BUNDLED, LearnedEncoder
 from lidarplace.scans.sequence import open_sequence, slice_sequence
@@ -75,6 +76,7 @@ def score(spec: str, checkpoint: Path | None, sequence, protocol, frames: Frames
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sequence", type=Path, default=HKU, help="a real drive with poses and times")
     parser.add_argument("--until", type=float, default=70.0, help="seconds: train before, query after")

@@ -31,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from lidarplace.index import vectors as vector_index
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.sequence import open_sequence
 
@@ -143,6 +144,7 @@ def measure_size(data: np.ndarray, queries: np.ndarray, with_hnsw: bool) -> None
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", type=Path, nargs="+", required=True)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])

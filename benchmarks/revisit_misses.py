@@ -25,6 +25,7 @@ from accuracy import Ranker
 from scipy.spatial import cKDTree
 
 from lidarplace.index.database import RERANK_CANDIDATES
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.scans.synthetic import KINDS, classify_revisits
 
@@ -32,6 +33,7 @@ POSITIVE_M, SAME_PLACE_M, IGNORED_M = 3.0, 6.0, 20.0  # kitti-logg3d ignores 3-2
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worlds", type=Path, nargs="+", required=True, help="`lidarplace simulate` outputs")
     parser.add_argument("--encoders", nargs="+", default=["bspr", "scancontext"])

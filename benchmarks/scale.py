@@ -38,6 +38,7 @@ from lidarplace.index.build import build_database
 from lidarplace.index.cluster import RayEncoding
 from lidarplace.index.milvus import MilvusVectors, collection_name
 from lidarplace.index.store import Place
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.sequence import open_sequence
 
@@ -153,6 +154,7 @@ def measured(name: str, size: int, fill_seconds: float, search, asked: np.ndarra
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sequence", type=Path, help="a session to build (e.g. var/apr/urban-9701/00)")
     parser.add_argument("--worlds", type=Path, nargs="*", default=[], help="`lidarplace simulate` outputs")

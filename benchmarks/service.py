@@ -49,6 +49,7 @@ from test_service_support import Server, write_street  # noqa: E402
 
 from lidarplace.index import Place, PlaceDatabase  # noqa: E402
 from lidarplace.index.build import build_database  # noqa: E402
+from lidarplace.models.allocator import keep_freed_memory  # noqa: E402
 from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder, l2_normalise  # noqa: E402
 from lidarplace.service import demo  # noqa: E402
 from lidarplace.service.auth import hash_key  # noqa: E402
@@ -206,6 +207,7 @@ class Builds:
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
     parser.add_argument("--requests", type=int, default=64, help="Queries per database and number of clients "

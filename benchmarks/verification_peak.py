@@ -35,6 +35,7 @@ from lidarplace.localisation.verify import (
     registration_quality,
     uncalibrated_confidence,
 )
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.scans.poses import pose_errors
 from lidarplace.scans.preprocess import transform_points
 from lidarplace.scans.projections import in_view
@@ -102,6 +103,7 @@ def spread(values: np.ndarray) -> str:
 
 
 def main() -> None:
+    keep_freed_memory()  # process-wide, so set at the entry (models/allocator.py)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worlds", type=Path, nargs="+", required=True, help="`lidarplace simulate` outputs")
     parser.add_argument("--every", type=int, default=4, help="every how many frames a query")

@@ -13,8 +13,17 @@ from lidarplace.clients import (
     cli_simulate,
     cli_train,
 )
+from lidarplace.models.allocator import keep_freed_memory
 
 app = typer.Typer(no_args_is_help=True, help="LiDAR place recognition.", pretty_exceptions_enable=False)
+
+
+@app.callback()
+def _process() -> None:
+    # process-wide settings, made once here at the command line's entry for every command (not when a
+    # component is built)
+    keep_freed_memory()
+
 app.add_typer(cli_scan.app, name="scan")
 app.command()(cli_serve.serve)
 app.add_typer(cli_serve.apikey, name="apikey")

@@ -33,9 +33,11 @@ class _Worker:
     def __init__(self, encoder: Encoder, sequence_path: str):
         import torch
 
+        from lidarplace.models.allocator import keep_freed_memory
         from lidarplace.scans.sequence import open_sequence
 
         torch.set_num_threads(1)
+        keep_freed_memory()  # this Ray worker's process-wide settings, at its entry
         self.encoder, self.sequence = encoder, open_sequence(sequence_path)
 
     def describe(self, frames: list[int]) -> list[Description]:

@@ -7,6 +7,10 @@ page by page, zeroed by the kernel, every time. Raising both thresholds keeps th
 which makes encoding faster at the same peak memory (docs/encoders.md, "Speed"). The cost is that a process's
 resident memory stays at its peak instead of shrinking after a burst: `LIDARPLACE_KEEP_FREED_MEMORY=0` in the
 environment keeps glibc's defaults.
+
+A process-wide setting, so it is made where a process starts, never when a component is built: the command
+line's callback (clients/cli.py), the service's startup (service/app.py), the job worker (service/jobs/worker.py),
+a Ray encoding worker (index/cluster.py) and the benchmarks that encode.
 """
 
 from __future__ import annotations

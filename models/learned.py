@@ -31,7 +31,6 @@ from pydantic import Field
 from torch import nn
 
 from lidarplace.config import Config
-from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.models.checkpoint import Checkpoint, load_checkpoint
 from lidarplace.models.encoder import Description, Encoder, EncoderError, check_points
 from lidarplace.scans.preprocess import voxel_downsample
@@ -97,7 +96,6 @@ class LearnedEncoder(Encoder):
 
     def __init__(self, checkpoint: str | Path | None = None, weights: str | None = None, device: str = "cpu",
                  **options: Any):
-        keep_freed_memory()
         loaded = self._load(checkpoint, weights)
         preprocess = dict(options.pop("preprocess", {}))
         view = {key: options.pop(key) if key in options else preprocess.pop(key)

@@ -9,6 +9,7 @@ import signal
 import sys
 import traceback
 
+from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.service.jobs.kinds import KINDS, Context
 from lidarplace.service.jobs.store import JobStore
 from lidarplace.service.settings import Settings
@@ -41,6 +42,7 @@ def run(settings: Settings, job_id: str) -> None:
 
 def main() -> None:
     die_with_parent()
+    keep_freed_memory()  # process-wide, so set at the job process's entry (models/allocator.py)
     settings_json, job_id = sys.argv[1], sys.argv[2]
     run(Settings.model_validate_json(settings_json), job_id)
 
