@@ -23,10 +23,10 @@ from tqdm import tqdm
 
 from lidarplace.localisation.odometry import lidar_odometry
 from lidarplace.models.pose_common import place_descriptors
+from lidarplace.models.pose_models import load_pose_model
 from lidarplace.models.scene_coordinates import ScanWindow, prepare_scan, solve_window, window_frames
 from lidarplace.scans.poses import travelled
 from lidarplace.scans.sequence import open_sequence
-from lidarplace.training.pose_models import load_pose_model
 
 
 def window_spec(text: str) -> tuple[int, float]:

@@ -100,7 +100,7 @@ def _pose_model_of(database, pose_model: Path | None):
     """The pose model named on the command line (checked against the database's map), else the database's own, else
     None."""
     from lidarplace.localisation.locate import check_pose_model_fits
-    from lidarplace.training.pose_models import database_pose_model, load_pose_model
+    from lidarplace.models.pose_models import database_pose_model, load_pose_model
 
     if pose_model is None:
         return database_pose_model(database.path)
@@ -211,9 +211,9 @@ def train_pose(
 ) -> None:
     """Train a map-free pose model on one map: it answers a scan's pose from the scan alone."""
     from lidarplace.config import ConfigError, layered
+    from lidarplace.models.pose_models import attach_to_database
     from lidarplace.scans.sensor_inference import infer_sensor
     from lidarplace.scans.sequence import open_sequence
-    from lidarplace.training.pose_models import attach_to_database
 
     with _exit_on_bad_input():
         if method not in METHODS:

@@ -32,11 +32,15 @@ from __future__ import annotations
 
 import functools
 import itertools
+import json
 import math
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load as load_tensors
 from scipy.spatial import cKDTree
 from torch import nn
 
@@ -55,6 +59,9 @@ from lidarplace.scans.preprocess import crop_range, farthest_point_indices, rand
 from lidarplace.scans.projections import range_image
 from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
+
+WEIGHTS, META = "model.safetensors", "apr.json"  # a checkpoint folder (`lidarplace.training.apr` writes it)
+FORMAT = "lidarplace-apr/2"
 
 
 def sample_points(points: np.ndarray, config: AprConfig, seed: int = 0) -> np.ndarray:
@@ -499,3 +506,29 @@ class PoseRegressor:
         """(world_T_query, confidence); `place` is the scan's place descriptor (`place_hash`'s encoder) if known."""
         poses, confidence = self.predict_batch([points], None if place is None else np.asarray(place)[None])
         return poses[0], float(confidence[0])
+
+
+def load_apr(folder: str | os.PathLike) -> PoseRegressor:
+    """A trained APR from its checkpoint folder (`lidarplace.training.apr` writes it), for inference."""
+    folder = Path(folder)
+    if not (folder / META).is_file() or not (folder / WEIGHTS).is_file():
+        raise PoseModelError(f"{folder}: not an APR checkpoint; expected {META} and {WEIGHTS} (from `lidarplace "
+                             "train-pose`)")
+    try:
+        meta = json.loads((folder / META).read_text())
+        if meta.get("format") != FORMAT:
+            raise PoseModelError(f"{folder}: APR checkpoint format {meta.get('format')!r}; expected "
+                                 f"{FORMAT!r} (retrain it with `lidarplace train-pose`)")
+        net = AprNet(AprConfig(**meta["config"]))
+        net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
+        normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
+        confidence = ConfidenceModel(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
+                                     meta["confidence"]["orientation_deg"])
+    except (json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
+        raise PoseModelError(f"{folder}: unreadable APR checkpoint ({error})") from None
+    net.eval()
+    regressor = PoseRegressor(net, normalisation, meta.get("training", {}), confidence)
+    if regressor.place_hash != meta.get("place_encoder_hash"):
+        raise PoseModelError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} "
+                             "encoder (its weights changed since); retrain it with `lidarplace train-pose`")
+    return regressor

@@ -35,13 +35,17 @@ the map is needed at query time: the map is in the weights.
 from __future__ import annotations
 
 import functools
+import json
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import Field, model_validator
+from safetensors.torch import load as load_tensors
 from torch import nn
 
 from lidarplace.config import Config
@@ -59,6 +63,8 @@ from lidarplace.scans.sensor_inference import scan_mismatch
 from lidarplace.scans.sensors import get_sensor
 
 INNER_M = 6.0
+WEIGHTS, META = "model.safetensors", "scr.json"  # a checkpoint folder (`training.scene_coordinates` writes it)
+FORMAT = "lidarplace-scr/1"
 
 
 class ScrConfig(Config):
@@ -541,3 +547,37 @@ def prepare_scan(points: np.ndarray, config: ScrConfig) -> tuple[np.ndarray, np.
     cells = grid_cells(points, config)
     centroids, counts = cell_centroids(points, cells, config)
     return grid_input(points, cells, config), centroids.astype(np.float32), counts
+
+
+def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegressor:
+    """A trained scene-coordinate model from its checkpoint folder (`lidarplace.training.scene_coordinates`
+    writes it), for inference."""
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / META).read_text())
+        if meta.get("format") != FORMAT:
+            raise PoseModelError(f"{folder}: scene-coordinate checkpoint format {meta.get('format')!r}; "
+                                 f"expected {FORMAT!r} (retrain it with `lidarplace train-pose --method "
+                                 "scene-coordinates`)")
+        # a checkpoint from before `inner_m` existed used every point
+        net = SceneCoordinateNet(ScrConfig.from_dict({"inner_m": 0.0, **meta["config"]}))
+        net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
+        cells = meta["classes"]
+        classes = WorldCells(tuple(cells["origin"]), cells["size"], cells["columns"], tuple(cells["keys"]))
+        normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
+        confidence = _confidence_model(meta["confidence"])
+        window = meta.get("window")
+        if window is not None:
+            window = ScanWindow(window["scans"], window["spacing_m"], _confidence_model(window["confidence"]))
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
+        raise PoseModelError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
+    regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence,
+                                         window)
+    if regressor.place_hash != meta.get("place_encoder_hash"):
+        raise PoseModelError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} "
+                             "encoder (its weights changed since); retrain it with `lidarplace train-pose`")
+    return regressor
+
+
+def _confidence_model(fields: dict) -> ConfidenceModel:
+    return ConfidenceModel(tuple(fields["coefficients"]), fields["position_m"], fields["orientation_deg"])

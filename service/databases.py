@@ -24,7 +24,7 @@ from lidarplace.service.errors import Conflict, NotFound, Unprocessable
 from lidarplace.service.schemas import NAME_PATTERN
 from lidarplace.service.settings import Settings
 
-# where `lidarplace train-pose --db` puts a model (training.pose_models.DATABASE_FOLDER; named here so that
+# where `lidarplace train-pose --db` puts a model (models.pose_models.DATABASE_FOLDER; named here so that
 # a query of a database without one never loads torch)
 POSE_MODEL_FOLDER = "pose_model"
 
@@ -46,7 +46,7 @@ def _stamp(path: Path) -> tuple[int, int] | None:
 
 
 def _load_pose_model(folder: Path):
-    from lidarplace.training.pose_models import load_pose_model  # torch, only where a model is
+    from lidarplace.models.pose_models import load_pose_model  # torch, only where a model is
 
     return load_pose_model(folder)
 

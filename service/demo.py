@@ -13,9 +13,9 @@ from lidarplace.index.build import build_database
 from lidarplace.localisation.place_scans import keep_place_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder
 from lidarplace.models.learned import BUNDLED
+from lidarplace.models.pose_models import attach_to_database
 from lidarplace.scans.synthetic import simulate
 from lidarplace.service.settings import Settings
-from lidarplace.training.pose_models import attach_to_database
 
 DEMO = "demo"
 WORLD, SEED, SESSIONS, FRAMES, SENSOR = "urban", 7, 2, 10, "hdl64"

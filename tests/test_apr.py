@@ -20,6 +20,7 @@ from lidarplace.models.pose_common import (
     log_quaternion,
     rotation_from_log_quaternion,
 )
+from lidarplace.models.pose_models import attach_to_database, database_pose_model, load_pose_model
 from lidarplace.scans.preprocess import transform_points
 from lidarplace.scans.sensors import get_sensor
 from lidarplace.scans.sequence import open_sequence, write_sequence
@@ -37,7 +38,6 @@ from lidarplace.training.apr import (
     train_pose_model,
     trajectory_anchors,
 )
-from lidarplace.training.pose_models import attach_to_database, database_pose_model, load_pose_model
 
 TINY = AprConfig(**TINY_APR)
 

@@ -7,7 +7,9 @@ from conftest import TINY_SCR
 from test_apr import _cloud, _map, _pose
 
 from lidarplace.models.pose_common import PoseModelError, WindowError
+from lidarplace.models.pose_models import attach_to_database, database_pose_model, load_pose_model
 from lidarplace.models.scene_coordinates import (
+    META,
     ScanWindow,
     SceneCoordinateNet,
     ScrConfig,
@@ -20,9 +22,7 @@ from lidarplace.models.scene_coordinates import (
 )
 from lidarplace.scans.poses import travelled
 from lidarplace.scans.preprocess import transform_points
-from lidarplace.training.pose_models import attach_to_database, database_pose_model, load_pose_model
 from lidarplace.training.scene_coordinates import (
-    META,
     PLOT,
     STATE,
     ScrTrainingConfig,

@@ -463,11 +463,11 @@ def test_learned_encoder_database_needs_no_service_change(service, tmp_path):
 
 
 def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp_path):
+    from lidarplace.models.pose_models import DATABASE_FOLDER, attach_to_database
     from lidarplace.models.scene_coordinates import ScrConfig
     from lidarplace.scans.io import read_scan
     from lidarplace.scans.sequence import write_sequence
     from lidarplace.service.databases import POSE_MODEL_FOLDER
-    from lidarplace.training.pose_models import DATABASE_FOLDER, attach_to_database
     from lidarplace.training.scene_coordinates import ScrTrainingConfig, train_scene_coordinates
 
     body = (real_data / "kitti00/000094.bin").read_bytes()

@@ -54,6 +54,9 @@ from scipy.spatial.transform import Rotation
 from lidarplace.config import Config
 from lidarplace.files import write_atomic
 from lidarplace.models.apr import (
+    FORMAT,
+    META,
+    WEIGHTS,
     AprConfig,
     AprNet,
     PoseRegressor,
@@ -70,7 +73,6 @@ from lidarplace.models.apr import (
 from lidarplace.models.apr_config import AprError
 from lidarplace.models.pose_common import (
     ConfidenceModel,
-    PoseModelError,
     PoseNormalisation,
     place_descriptors,
     place_encoder,
@@ -81,7 +83,7 @@ from lidarplace.scans.projections import range_image_pixels, range_image_size
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.pose_state import cosine_schedule, logistic_confidence, resume, save_state
 
-WEIGHTS, META, STATE, PLOT = "model.safetensors", "apr.json", "train_state.pt", "validation.png"
+STATE, PLOT = "train_state.pt", "validation.png"
 CACHE_VERSION = 1
 
 
@@ -569,32 +571,7 @@ def _save_weights(net: AprNet, out: Path) -> None:
 
 
 def _save_meta(regressor: PoseRegressor, out: Path) -> None:
-    meta = {"format": "lidarplace-apr/2", "config": regressor.net.config.as_dict(),
+    meta = {"format": FORMAT, "config": regressor.net.config.as_dict(),
             "normalisation": asdict(regressor.normalisation), "confidence": asdict(regressor.confidence),
             "place_encoder_hash": regressor.place_hash, "training": regressor.info}
     write_atomic(out / META, json.dumps(meta, indent=2).encode())
-
-
-def load_apr(folder: str | os.PathLike) -> PoseRegressor:
-    folder = Path(folder)
-    if not (folder / META).is_file() or not (folder / WEIGHTS).is_file():
-        raise PoseModelError(f"{folder}: not an APR checkpoint; expected {META} and {WEIGHTS} (from `lidarplace "
-                             "train-pose`)")
-    try:
-        meta = json.loads((folder / META).read_text())
-        if meta.get("format") != "lidarplace-apr/2":
-            raise PoseModelError(f"{folder}: APR checkpoint format {meta.get('format')!r}; expected "
-                                 "'lidarplace-apr/2' (retrain it with `lidarplace train-pose`)")
-        net = AprNet(AprConfig(**meta["config"]))
-        net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
-        normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
-        confidence = ConfidenceModel(tuple(meta["confidence"]["coefficients"]), meta["confidence"]["position_m"],
-                                     meta["confidence"]["orientation_deg"])
-    except (json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
-        raise PoseModelError(f"{folder}: unreadable APR checkpoint ({error})") from None
-    net.eval()
-    regressor = PoseRegressor(net, normalisation, meta.get("training", {}), confidence)
-    if regressor.place_hash != meta.get("place_encoder_hash"):
-        raise PoseModelError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} "
-                             "encoder (its weights changed since); retrain it with `lidarplace train-pose`")
-    return regressor

@@ -43,13 +43,15 @@ from safetensors.torch import save as save_tensors
 from lidarplace.config import Config
 from lidarplace.files import write_atomic
 from lidarplace.models.pose_common import (
-    ConfidenceModel,
     PoseModelError,
     PoseNormalisation,
     place_descriptors,
     place_encoder,
 )
 from lidarplace.models.scene_coordinates import (
+    FORMAT,
+    META,
+    WEIGHTS,
     ScanWindow,
     SceneCoordinateNet,
     SceneCoordinatePrediction,
@@ -69,8 +71,7 @@ from lidarplace.scans.sequence import open_sequence
 from lidarplace.training.apr import Augmentation, augmentation_transform, error_summary, plot_validation, score_errors
 from lidarplace.training.pose_state import cosine_schedule, logistic_confidence, resume, save_state
 
-WEIGHTS, META, STATE, PLOT = "model.safetensors", "scr.json", "train_state.pt", "validation.png"
-FORMAT = "lidarplace-scr/1"
+STATE, PLOT = "train_state.pt", "validation.png"
 CACHE_VERSION = 2  # 2: views drawn by training.apr.augmentation_transform
 
 
@@ -371,35 +372,3 @@ def save_meta(regressor: SceneCoordinateRegressor, out: Path) -> None:
             "window": None if regressor.window is None else asdict(regressor.window),
             "training": regressor.info}
     write_atomic(out / META, json.dumps(meta, indent=2).encode())
-
-
-def load_scene_coordinates(folder: str | os.PathLike) -> SceneCoordinateRegressor:
-    folder = Path(folder)
-    try:
-        meta = json.loads((folder / META).read_text())
-        if meta.get("format") != FORMAT:
-            raise PoseModelError(f"{folder}: scene-coordinate checkpoint format {meta.get('format')!r}; "
-                                 f"expected {FORMAT!r} (retrain it with `lidarplace train-pose --method "
-                                 "scene-coordinates`)")
-        # a checkpoint from before `inner_m` existed used every point
-        net = SceneCoordinateNet(ScrConfig.from_dict({"inner_m": 0.0, **meta["config"]}))
-        net.load_state_dict(load_tensors((folder / WEIGHTS).read_bytes()))
-        cells = meta["classes"]
-        classes = WorldCells(tuple(cells["origin"]), cells["size"], cells["columns"], tuple(cells["keys"]))
-        normalisation = PoseNormalisation(tuple(meta["normalisation"]["mean"]), meta["normalisation"]["scale"])
-        confidence = _confidence_model(meta["confidence"])
-        window = meta.get("window")
-        if window is not None:
-            window = ScanWindow(window["scans"], window["spacing_m"], _confidence_model(window["confidence"]))
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, RuntimeError) as error:
-        raise PoseModelError(f"{folder}: unreadable scene-coordinate checkpoint ({error})") from None
-    regressor = SceneCoordinateRegressor(net.eval(), classes, normalisation, meta.get("training", {}), confidence,
-                                         window)
-    if regressor.place_hash != meta.get("place_encoder_hash"):
-        raise PoseModelError(f"{folder}: trained on the descriptors of another {net.config.place_encoder!r} "
-                             "encoder (its weights changed since); retrain it with `lidarplace train-pose`")
-    return regressor
-
-
-def _confidence_model(fields: dict) -> ConfidenceModel:
-    return ConfidenceModel(tuple(fields["coefficients"]), fields["position_m"], fields["orientation_deg"])

@@ -1,6 +1,6 @@
-"""A map's pose model on disk, of either kind: an APR (`apr.json`, `lidarplace.training.apr`) or a
-scene-coordinate model (`scr.json`, `lidarplace.training.scene_coordinates`), each beside its
-`model.safetensors`; and the copy a database carries in `<database>/pose_model/`."""
+"""A map's pose model on disk, of either kind, loaded for inference: an APR (`apr.json`, `lidarplace.models.apr`)
+or a scene-coordinate model (`scr.json`, `lidarplace.models.scene_coordinates`), each beside its
+`model.safetensors` (written by `lidarplace.training`); and the copy a database carries in `<database>/pose_model/`."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import shutil
 from pathlib import Path
 
 from lidarplace.files import write_atomic
+from lidarplace.models import apr, scene_coordinates
 from lidarplace.models.apr import PoseRegressor
 from lidarplace.models.pose_common import PoseModelError
 from lidarplace.models.scene_coordinates import SceneCoordinateRegressor
-from lidarplace.training import apr, scene_coordinates
 
 DATABASE_FOLDER = "pose_model"
 WEIGHTS = "model.safetensors"
