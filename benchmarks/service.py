@@ -49,6 +49,7 @@ from test_service_support import Server, write_street  # noqa: E402
 
 from lidarplace.index import Place, PlaceDatabase  # noqa: E402
 from lidarplace.index.build import build_database  # noqa: E402
+from lidarplace.localisation.locate import Localiser, database_encoder  # noqa: E402
 from lidarplace.models.allocator import keep_freed_memory  # noqa: E402
 from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder, l2_normalise  # noqa: E402
 from lidarplace.service import demo  # noqa: E402
@@ -100,13 +101,12 @@ def in_process(path: Path, bodies: list[bytes], requests: int) -> list[float]:
     faiss.omp_set_num_threads(settings.search_threads)
     torch.set_num_threads(settings.encode_threads)
     database = PlaceDatabase.open(path)
-    encoder = get_encoder(database.manifest["encoder"]["name"])
+    localiser = Localiser(database, database_encoder(database))
     latencies = []
     for index in range(requests + 3):
         started = time.perf_counter()
         scan = decode_body(bodies[index % len(bodies)], None, settings.max_points, "query")
-        description = encoder.describe(np.ascontiguousarray(scan.points))
-        database.search_descriptions(encoder, [description], k=5)
+        localiser.locate(scan.points, top_n=5, verify_top=0)
         latencies.append(time.perf_counter() - started)
     database.close()
     return latencies[3:]

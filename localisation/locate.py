@@ -198,6 +198,9 @@ class Localiser:
             if self.pose_model is None:
                 raise WindowError("the database has no pose model: earlier scans are for one with a window; send "
                                   "the query scan alone")
+            if not hasattr(self.pose_model, "predict_window"):  # a model with one checks the window's size itself
+                raise WindowError(f"this pose model ({self.pose_model.method}) takes one scan; send the query scan "
+                                  "alone")
             if odometry is None:
                 raise WindowError("earlier scans need their poses: odometry, one pose per scan (earlier ones first, "
                                   "the query's last) in any one frame")

@@ -21,6 +21,7 @@ from lidarplace.files import write_atomic
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.errors import DatabaseError
 from lidarplace.index.store import Place
+from lidarplace.scans.cloud import as_cloud
 from lidarplace.scans.io import load_npy, read_scan
 from lidarplace.scans.preprocess import crop_range, voxel_downsample
 from lidarplace.scans.sequence import open_sequence
@@ -37,7 +38,8 @@ class MissingPlaceScan(DatabaseError):
 def downsample(points: np.ndarray, voxel_size: float = DEFAULT_VOXEL, max_range: float = DEFAULT_MAX_RANGE
                ) -> np.ndarray:
     """The x, y, z of a cloud within `max_range`, replaced by voxel means: what registration works on."""
-    return voxel_downsample(crop_range(np.asarray(points)[:, :3], 0.0, max_range), voxel_size)
+    cropped = crop_range(as_cloud(points, "cloud to downsample")[:, :3], 0.0, max_range, check_input=False)
+    return voxel_downsample(cropped, voxel_size, check_input=False)
 
 
 class PlaceScans:

@@ -44,7 +44,7 @@ from lidarplace.index.database import Match
 from lidarplace.index.errors import DatabaseError
 from lidarplace.localisation.place_scans import DEFAULT_VOXEL, PlaceScans, downsample
 from lidarplace.models.scancontext import ScanContext
-from lidarplace.scans.preprocess import as_cloud
+from lidarplace.scans.cloud import as_cloud
 
 CALIBRATION_FILE = "pose_calibration.json"
 UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.5
@@ -350,7 +350,7 @@ def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibrati
         raise VerificationError(f"{len(prior_yaws)} prior yaws for {len(matches)} matches; expected one each")
     if not matches:
         return Verification([], calibration.calibrated)
-    query = QueryRegistration(downsample(as_cloud(query, "query cloud"), scans.voxel_size or DEFAULT_VOXEL), config)
+    query = QueryRegistration(downsample(query, scans.voxel_size or DEFAULT_VOXEL), config)
     candidates = []
     for i, match in enumerate(matches):
         yaw = match.yaw if match.yaw is not None else (prior_yaws[i] if prior_yaws is not None else None)
