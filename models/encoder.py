@@ -88,7 +88,7 @@ class Encoder(ABC):
     @property
     def config_hash(self) -> str:
         """SHA-256 of the canonical config and the checkpoint's bytes; kept while the config stays the same, since
-        every search checks it and hashing bspr's 4.3 MB of weights took 3 ms a query."""
+        every search checks it and hashing a learned encoder's weights again would cost every query."""
         canonical = json.dumps(
             {"name": self.name, "version": self.version, "config": self.config},
             sort_keys=True,

@@ -6,8 +6,8 @@
   batch norm; a linear projection to `dim`.
   - The whole prepared cloud in the U-Net (version 5, `whole_cloud`): up to `max_voxels` (8192) prepared
     points instead of the `points` (1024) sampled ones, so the convolutions see whole surfaces. With the
-    loss radii of bspr and its 24 training worlds it raised the held-out means of kitti-logg3d recall@1
-    from 64.6% to 73.0% (docs/experiments/2026-12-24-logpr-whole-cloud.md); `whole_cloud=False` gives
+    loss radii of bspr and its 24 training worlds it is version 5 (docs/experiments/2026-12-24-logpr-whole-cloud.md
+    has its figures against version 4); `whole_cloud=False` gives
     version 4's U-Net over the sampled points.
   - Invariant to yaw (version 4, `sectors`): the voxels are cylindrical, `sectors` azimuth sectors by 1 m of
     range by 1 m of height, and the sparse convolutions wrap around the azimuth; the PointNet sees range and

@@ -28,8 +28,9 @@ the map is needed at query time: the map is in the weights.
 - Loss (PELoc eq. 7 on the regressed part): cross-entropy of the world cell plus `offset_weight` times the L1
   of the offset (in cells) and height (in 10 m); optionally PELoc's KP-CL on the cell features
   (`key_point_contrastive_loss`, through the `contrastive_dim` projection).
-- Window (`ScanWindow`, `predict_window`; STCLoc's temporal constraint, paper 001): the newest scan's pose from
-  one RANSAC over the correspondences of several scans of the drive, brought into its frame by their odometry.
+- Window (`ScanWindow`, `predict_window`; the temporal constraint of STCLoc, "Deep LiDAR Localization With
+  Spatio-Temporal Constraints"): the newest scan's pose from one RANSAC over the correspondences of several scans
+  of the drive, brought into its frame by their odometry.
 """
 
 from __future__ import annotations
@@ -277,7 +278,7 @@ KP_CL_DIM = 128  # PELoc: the projected features have 128 dimensions
 
 def key_point_contrastive_loss(net: SceneCoordinateNet, features: torch.Tensor, cells: torch.Tensor,
                                temperature: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    """PELoc's KP-CL (paper 003, eqs. 5-6) over the cells of each scan: two views of the features (B, K, C) with
+    """PELoc's KP-CL (eqs. 5-6) over the cells of each scan: two views of the features (B, K, C) with
     noise of norm 0.1 along their signs, projected and normalised; a cell's own first view is its positive, the
     other cells' first and second views its negatives (the same cell drawn twice is neither; a cell without
     negatives adds nothing)."""

@@ -48,7 +48,7 @@ class SparseTensor:
 
 def unique_rows(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """`torch.unique(coords, dim=0, return_inverse=True)` for int64 (N, D) rows, through one integer key a row:
-    the same sorted rows and inverse, 0.18 ms instead of 1.8 ms for 1024 voxels on one CPU thread."""
+    the same sorted rows and inverse, without the row-wise sort that makes `dim=0` slow on the CPU."""
     if len(coords) == 0:
         return coords, torch.zeros(0, dtype=torch.long, device=coords.device)
     low = coords.min(0).values

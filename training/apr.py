@@ -145,8 +145,8 @@ class TrainingConfig(Config):
     lti_probability: float = Field(0.5, description="probability that a step draws a lateral view")
     rft_ratio: float = Field(0.0, description="PELoc's RFT: each epoch leaves out one random run of this share of "
                                               "every trajectory's frames, so the model cannot lean on the "
-                                              "trajectory being continuous (PELoc: 0.05); off by default, since at "
-                                              "0.05 it made the pose benchmark's APR worse (docs/pose.md)")
+                                              "trajectory being continuous (PELoc: 0.05); off by default, since "
+                                              "it made the pose benchmark's APR worse (docs/apr.md)")
     max_minutes: float = Field(0.0, description="stop after the first epoch that ends past this wall time "
                                                 "(0: no limit)")
     anchor_spacing: float = Field(5.0, description="metres between the anchors of the heads' anchor "

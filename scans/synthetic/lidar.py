@@ -48,7 +48,7 @@ def rotate(vectors: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """rotation @ v for each row v of (N, 3) float32 `vectors`.
 
     Three matrix-vector products rather than one (N, 3) x (3, 3) product: on a busy machine the latter goes
-    to a multi-threaded BLAS kernel that waits for busy cores (112 ms against 2 ms for 128k rows here).
+    to a multi-threaded BLAS kernel that waits for busy cores.
     """
     rotation = np.asarray(rotation, dtype=np.float32)
     return np.stack([vectors @ row for row in rotation], axis=1)
