@@ -21,8 +21,8 @@ its own distance (`scancontext`: the column-shift distance, as its reference; `b
 (bundled weights) or NAME=CHECKPOINT_FOLDER, either followed by encoder options, e.g. `scancontext,fov_deg=70.4`.
 
 `--pose-ranked` adds a row for each encoder that ranks as the service's query does once it registers: its
-LOCATE_K best places, the first `--verify-top` of them registered onto the query (default 3, the setting of the
-docs' figures; a query registers 1 unless it asks for more) by `lidarplace.localisation.verify`, uncalibrated as in
+LOCATE_K best places, the first `--verify-top` of them registered onto the query in order until one verifies
+(default: a query's) by `lidarplace.localisation.verify`, uncalibrated as in
 a database no one has calibrated, and where one verifies, the places nearest its pose among those and the ones
 around it (`lidarplace.localisation.locate`); a query's score stays its best descriptor distance.
 
@@ -49,7 +49,7 @@ from lidarplace.evaluation.retrieval import cosine_top_k
 from lidarplace.evaluation.scoring import Session, evaluate_session_pairs, evaluate_within_sequence
 from lidarplace.index.database import RERANK_CANDIDATES, Match
 from lidarplace.index.store import Place
-from lidarplace.localisation.locate import LocaliseConfig, nearest_first
+from lidarplace.localisation.locate import DEFAULT_VERIFY_TOP, LocaliseConfig, nearest_first
 from lidarplace.localisation.place_scans import DEFAULT_VOXEL, downsample
 from lidarplace.localisation.verify import verify
 from lidarplace.models.allocator import keep_freed_memory
@@ -66,7 +66,7 @@ BREAK = 3600.0
 SHOWN_KINDS = ("same", "opposite", "lateral")
 DISTANCE_BANDS = (4.0, 10.0)  # metres: bands 0-4, 4-10 and 10-25 (pnv's positive radius)
 LOCALISE = LocaliseConfig()
-LOCATE_K, LOCATE_VERIFY_TOP = LOCALISE.top_n, 3  # a query's default top_n; the docs' figures register 3
+LOCATE_K, LOCATE_VERIFY_TOP = LOCALISE.top_n, DEFAULT_VERIFY_TOP  # a query's defaults
 
 
 class Ranker:
@@ -144,7 +144,8 @@ def pose_ranked_search(search, encoder, query_vectors, db_vectors, query_payload
     def ranked(row: int, allowed: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         ids, distances = search(row, allowed, max(k, LOCATE_K))
         matches = matches_of(row, ids, distances)
-        best = verify(query_frames.cloud(row), matches[:verify_top], db_frames).best
+        best = verify(query_frames.cloud(row), matches[:verify_top], db_frames,
+                      until_verified=not LOCALISE.register_all).best
         if best is not None:
             pose = best.world_T_query
             metres = np.linalg.norm(db_frames.poses[allowed, :2, 3] - pose[:2, 3], axis=1)

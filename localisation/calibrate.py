@@ -22,7 +22,7 @@ import numpy as np
 from sklearn.linear_model import LogisticRegression
 
 from lidarplace.index.database import PlaceDatabase
-from lidarplace.localisation.locate import Localiser, Located, database_encoder
+from lidarplace.localisation.locate import LocaliseConfig, Localiser, Located, database_encoder
 from lidarplace.localisation.place_scans import PlaceScans
 from lidarplace.localisation.verify import Calibration, RegistrationConfig, Verification, verify
 from lidarplace.scans.poses import pose_errors
@@ -138,7 +138,7 @@ def calibrate_database(database_path: str | Path, sequence_path: str | Path, tar
     frames = list(range(0, len(sequence), every))
     with PlaceDatabase.open(database_path) as database:
         localiser = Localiser(database, database_encoder(database, encoder_options), calibration=Calibration(),
-                              registration=config)
+                              config=LocaliseConfig(register_all=True), registration=config)
         located = localiser.locate_sequence(sequence, frames, progress, top_n=k, verify_top=verify_top)
     located = with_hard_negatives(located, sequence, frames, PlaceScans(database_path), tolerance, config)
     calibration = fit_calibration(calibration_samples(located, sequence.poses[frames], tolerance, config),

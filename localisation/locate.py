@@ -24,8 +24,9 @@ from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from lidarplace.config import Config
 from lidarplace.index.database import Match, PlaceDatabase
 from lidarplace.index.errors import DatabaseError
 from lidarplace.index.store import PlaceFilter
@@ -38,7 +39,7 @@ from lidarplace.scans.sequence import Sequence
 from lidarplace.timing import Stopwatch
 
 POSE_METHODS = ("apr-bica", "scene-coordinates")  # the `method` of each kind of pose model
-DEFAULT_VERIFY_TOP = 1  # places registered where the database keeps place scans (docs/pose.md, "Verification")
+DEFAULT_VERIFY_TOP = 3  # places registered, until one verifies, where the database keeps place scans (docs/pose.md)
 
 
 class PoseMethodError(ValueError):
@@ -53,15 +54,15 @@ class PoseModel(Protocol):
     def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]: ...
 
 
-class LocaliseConfig(BaseModel):
+class LocaliseConfig(Config):
     """How a query is answered."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     top_n: int = Field(5, ge=1, description="Places an answer returns.")
     verify_top: int | None = Field(None, ge=0, description=(
         f"Of those, how many are registered to verify the pose (at most top_n); default {DEFAULT_VERIFY_TOP} where "
         "the database keeps place scans, else 0."))
+    register_all: bool = Field(False, description="Register all verify_top places and keep the most confident "
+                                                  "verified one; false: stop at the first place that verifies.")
     apr_search_radius: float = Field(10.0, gt=0, description="Metres around the map-free position searched when no "
                                                              "retrieved place verifies.")
     apr_seeded: int = Field(2, ge=0, description="Places near the map-free pose registered then.")
@@ -226,7 +227,7 @@ class Localiser:
         if verify_top:
             with watch.step("verify"):
                 verification = verify(points, matches[:verify_top], self.scans, self.calibration, self.registration,
-                                      prior_yaws)
+                                      prior_yaws, until_verified=not self.config.register_all)
                 best = verification.best
                 if best is None and apr_pose is not None:
                     near = self._near_apr(description, apr_pose, where, {m.id for m in matches[:verify_top]})

@@ -342,10 +342,11 @@ class Verification:
 
 
 def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibration: Calibration = Calibration(),
-           config: RegistrationConfig = RegistrationConfig(), prior_yaws: list[float | None] | None = None
-           ) -> Verification:
-    """Register the query against each matched place and judge each registration.
-    `prior_yaws` (one per match, e.g. from an APR pose) is used where the match carries no yaw."""
+           config: RegistrationConfig = RegistrationConfig(), prior_yaws: list[float | None] | None = None,
+           until_verified: bool = False) -> Verification:
+    """Register the query against each matched place in order and judge each registration; with `until_verified`,
+    stop after the first that verifies. `prior_yaws` (one per match, e.g. from an APR pose) is used where the match
+    carries no yaw."""
     if prior_yaws is not None and len(prior_yaws) != len(matches):
         raise VerificationError(f"{len(prior_yaws)} prior yaws for {len(matches)} matches; expected one each")
     if not matches:
@@ -357,4 +358,6 @@ def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibrati
         registration = query.onto(scans.load(match.place), yaw)
         confidence = calibration.confidence(registration, match.distance, config)
         candidates.append(Candidate(match, registration, confidence, confidence >= calibration.confidence_threshold))
+        if until_verified and candidates[-1].verified:
+            break
     return Verification(candidates, calibration.calibrated)

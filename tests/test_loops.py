@@ -113,17 +113,18 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--top", "3",
                                  "--pose-model", str(tmp_path / "apr")])
     assert result.exit_code == 0, result.output
-    answer = json.loads(result.output)
-    assert len(answer["places"]) == 3 and answer["calibrated"] and answer["pose_source"] == "verified"
-    peaks = [p["verification"]["peak"] for p in answer["places"] if "verification" in p]
+    answer = json.loads(result.output)  # the service's answer (QueryResult)
+    verified, apr = answer["pose_estimates"]["verified"], answer["pose_estimates"]["apr"]
+    assert len(answer["matches"]) == 3 and verified["method"] == "registration, calibrated"
+    peaks = [m["verification"]["peak"] for m in answer["matches"] if m["verification"]]
     assert answer["ranked_by"] == "pose" and peaks and all(0 < peak <= 1 for peak in peaks)
-    position, rotation = pose_errors(np.array(answer["pose"])[None], query.poses[4][None])
+    position, rotation = pose_errors(np.array(verified["pose"])[None], query.poses[4][None])
     assert position[0] < 0.3 and np.degrees(rotation[0]) < 1.0
-    verified = [p["verification"]["confidence"] for p in answer["places"] if p["verification"]["verified"]]
-    assert answer["confidence"] == pytest.approx(max(verified), abs=1e-4)
-    assert np.array(answer["apr"]["pose"]).shape == (4, 4) and 0 <= answer["apr"]["confidence"] <= 1
-    assert answer["apr"]["calibrated"] and answer["apr"]["method"] == "scene-coordinates"
-    assert answer["apr"]["scans"] == 1
+    confidences = [m["verification"]["confidence"] for m in answer["matches"]
+                   if m["verification"] and m["verification"]["verified"]]
+    assert verified["confidence"] == pytest.approx(max(confidences), abs=1e-4)
+    assert np.array(apr["pose"]).shape == (4, 4) and 0 <= apr["confidence"] <= 1
+    assert apr["method"] == "scene-coordinates, calibrated"  # one scan: no window in the method
     assert json.loads((tmp_path / "apr" / "scr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
 
     write_kitti_poses(tmp_path / "odometry.txt", query.poses[[0, 2, 4]])
@@ -134,11 +135,11 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
                                  "--pose-model", str(tmp_path / "apr"), *window, "--odometry",
                                  str(tmp_path / "odometry.txt"), "--times", str(tmp_path / "times.txt")])
     assert result.exit_code == 0, result.output
-    windowed = json.loads(result.output)["apr"]
-    assert windowed["scans"] == 3 and windowed["calibrated"] and windowed["pose"] != answer["apr"]["pose"]
+    windowed = json.loads(result.output)["pose_estimates"]["apr"]
+    assert windowed["method"] == "scene-coordinates, window of 3 scans, calibrated" and windowed["pose"] != apr["pose"]
     odometry = ["--odometry", str(tmp_path / "odometry.txt")]
     for wrong, expected in ((window, "need their poses"), (odometry, "pass those too"),
-                            ([*window[:2], *odometry], "(2, newest last)"),
+                            ([*window[:2], *odometry], "expected 2 poses"),
                             ([*window, *odometry, "--times", str(tmp_path / "shuffled.txt")], "times go backwards"),
                             ([*window, "--times", str(tmp_path / "times.txt")], "need their poses")):
         result = runner.invoke(app, ["locate", str(query.frames[4]), "--db", str(root / "db"), "--pose-model",
