@@ -16,6 +16,9 @@ from lidarplace.config import describe
 # preprocess models are shown); imported only when shown (some import torch or open3d)
 CONFIGS = {
     "train": ("`lidarplace train`: metric learning of bspr or logpr", "lidarplace.training.config:TrainConfig"),
+    "adapt": ("`lidarplace adapt`: the bundled bspr weights fine-tuned on your own drive",
+              "lidarplace.training.adapt:AdaptConfig"),
+    "localise": ("how a query is answered (top_n, verify_top, ...)", "lidarplace.localisation.locate:LocaliseConfig"),
     "train-pose-scr": ("`lidarplace train-pose` (scene-coordinates); the model's fields under model",
                        "lidarplace.training.scene_coordinates:ScrTrainingConfig"),
     "train-pose-apr": ("`lidarplace train-pose --method apr` (the cpu preset's sizes); the model's fields under "

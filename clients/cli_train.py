@@ -59,3 +59,33 @@ def train(
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from None
     typer.echo(json.dumps(result))
+
+
+ADAPT_FIELDS_HELP = "`lidarplace config show adapt` lists the fields, their defaults and what they do"
+
+
+def adapt(
+    sequences: list[Path] = typer.Option(..., "--sequence", help="A drive with poses and times, in any layout "
+                                                                 "`lidarplace scan info` reads (repeatable)."),
+    out: Path = typer.Option(..., help="Folder: adapt.json, validation.png, the adapted weights (adapted/best) "
+                                       "and their training files."),
+    config: Path = typer.Option(None, help=f"JSON (or TOML) file of adapt's fields; {ADAPT_FIELDS_HELP}."),
+    assignments: list[str] = typer.Option([], "--set", help=f"FIELD=VALUE over the defaults and --config "
+                                                            f"(repeatable); {ADAPT_FIELDS_HELP}."),
+    threads: int = typer.Option(None, help="torch CPU threads (default: torch's)."),
+) -> None:
+    """Fine-tune the bundled bspr weights on your own drive; print which weights to build with, as JSON."""
+    import torch
+
+    from lidarplace.training.adapt import AdaptConfig, AdaptError
+    from lidarplace.training.adapt import adapt as run_adapt
+
+    try:
+        chosen = AdaptConfig.model_validate(layered(file=config, assignments=assignments))
+        if threads is not None:
+            torch.set_num_threads(threads)
+        result = run_adapt(sequences, out, chosen, log=lambda line: typer.echo(line, err=True))
+    except (AdaptError, *TRAIN_ERRORS) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from None
+    typer.echo(json.dumps(result))

@@ -64,6 +64,11 @@ class TrainConfig(Config):
                                                                   "with kitti-logg3d) takes its queries from this "
                                                                   "many seconds after its first frame on, e.g. the "
                                                                   "revisits after the part sliced off for training")
+    anchor_weight: float = Field(0.0, ge=0, description="weight of the squared distance of the weights from the "
+                                                        "init checkpoint's, summed (L2-SP), which keeps a small "
+                                                        "drive from pulling them far")
+    patience: int = Field(0, ge=0, description="stop after this many epochs without a better validation score "
+                                               "(0: run every epoch)")
     augmentation: Augmentation = Field(Augmentation(), description="augmentation of the prepared clouds")
     network: dict[str, Any] = Field({}, description="architecture options of the encoder (`lidarplace config show "
                                                     "bspr` or `logpr`, under network), e.g. {\"dim\": 128}")

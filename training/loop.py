@@ -20,13 +20,16 @@ every database frame still ranks nearby places above distant ones: the fine radi
 away as far as one 1 km away. `ordered_weight` adds `ordered_triplets` on the descriptor and the match maps:
 of two frames of the anchor's world, the one at least `ordered_gap` metres nearer (and within the coarse
 positive radius) must be nearer in the descriptor, which the coarse radii leave open between 25 and 50 m.
-With `average_decay`, an exponential moving average of the weights is what is validated and saved.
+With `average_decay`, an exponential moving average of the weights is what is validated and saved. With an
+`init` checkpoint, `anchor_weight` adds the squared distance of the weights from its own (L2-SP).
 
 After each epoch the network encodes the validation frames (without augmentation) and recall@1 is scored
 with `lidarplace.evaluation` (`validation_protocol` across the sessions of each world, or `kitti-logg3d`
 inside a world with one session), re-ranked as at query time when the encoder re-ranks (and then also by
-the cosine alone); the checkpoint folder `out` then holds the last epoch, `out/best` the best recall@1,
-`out/history.json` and `out/training.png` the loss and recall curves.
+the cosine alone), or a caller's `validate(encoder)` gives the epoch's figures and its `score`; the checkpoint
+folder `out` then holds the last epoch, `out/best` the best recall@1 (or score), `out/history.json` and
+`out/training.png` the loss and recall curves. With `patience`, training stops once that many epochs in a row
+brought no better score.
 """
 
 from __future__ import annotations
@@ -219,8 +222,11 @@ def _save(encoder: LearnedEncoder, folder: Path, config: TrainConfig, history: l
                     training={"config": json.loads(config.model_dump_json()), "history": history})
 
 
-def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
-    """Train (or resume training) an encoder; returns the history and where the checkpoints are."""
+def train(config: TrainConfig, log: Callable[[str], None] = print,
+          validate: Callable[[LearnedEncoder], dict] | None = None) -> dict:
+    """Train (or resume training) an encoder; returns the history and where the checkpoints are. `validate`
+    replaces the validation of `config.validation`: it scores the encoder after each epoch, its dict's `score`
+    (higher is better) choosing the best epoch."""
     for name, positive, negative in (("", config.positive_radius, config.negative_radius),
                                      ("coarse-", config.coarse_positive_radius, config.coarse_negative_radius)):
         if negative < positive:
@@ -247,6 +253,13 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
     cache = config.cache or out / "cache"
     frames = load_frames(config.sequences, encoder, cache, config.progress)
     validation = load_frames(config.validation, encoder, cache, config.progress) if config.validation else frames
+    if validate is None:
+        def validate(encoder: LearnedEncoder) -> dict:
+            recalls = validation_recalls(encoder, validation, config.validation_protocol,
+                                         config.validation_queries_from)
+            return {**recalls, "score": recalls["recall_at_1"]}
+    anchor = {name: value.detach().clone() for name, value in encoder.network.named_parameters()} \
+        if config.anchor_weight and config.init is not None else None
     sampler = PairSampler(frames, config.positive_radius, config.revisit_gap,
                           config.negative_radius if config.nearby_negatives else None, config.one_world_batches,
                           config.balanced_worlds)
@@ -296,6 +309,9 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
                     output, pair_masks(frames, index, config.coarse_positive_radius, config.coarse_negative_radius))
             if config.ordered_weight:
                 loss = loss + config.ordered_weight * ordered_loss(output, index)
+            if anchor is not None:
+                loss = loss + config.anchor_weight * sum(
+                    (value - anchor[name]).square().sum() for name, value in encoder.network.named_parameters())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -306,13 +322,15 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         if average is not None:  # validate and save the averaged weights, train on with the live ones
             live = {name: value.clone() for name, value in encoder.network.state_dict().items()}
             encoder.network.load_state_dict(average.module.state_dict())
-        recalls = validation_recalls(encoder, validation, config.validation_protocol, config.validation_queries_from)
-        recall = recalls["recall_at_1"]
+        recalls = validate(encoder)
+        score = recalls["score"]
         history.append({"epoch": epoch, "loss": float(np.mean(losses)), **recalls})
         cosine = f" (cosine alone {recalls['cosine_recall_at_1']:.3f})" if "cosine_recall_at_1" in recalls else ""
-        log(f"epoch {epoch}: loss {history[-1]['loss']:.4f}, validation recall@1 {recall:.3f}{cosine}")
-        scored = [entry["recall_at_1"] for entry in history if np.isfinite(entry["recall_at_1"])]
-        if not (out / "best").is_dir() or (np.isfinite(recall) and recall >= max(scored)):
+        log(f"epoch {epoch}: loss {history[-1]['loss']:.4f}, validation recall@1 {recalls['recall_at_1']:.3f}"
+            f"{cosine}" + ("" if score == recalls["recall_at_1"] else f", score {score:.3f}"))
+        scored = [entry.get("score", entry["recall_at_1"]) for entry in history]
+        scored = [value for value in scored if np.isfinite(value)]
+        if not (out / "best").is_dir() or (np.isfinite(score) and score >= max(scored)):
             _save(encoder, out / "best", config, history)
         _save(encoder, out, config, history)
         state = {"optimizer": optimizer.state_dict(), "epoch": epoch, "history": history}
@@ -322,4 +340,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = print) -> dict:
         torch.save(state, state_path)
         (out / "history.json").write_text(json.dumps(history, indent=2) + "\n")
         _plot(history, out / "training.png")
+        if config.patience and len(scored) > config.patience and max(scored[-config.patience:]) < max(scored):
+            log(f"no better validation score in {config.patience} epochs: stopping after epoch {epoch}")
+            break
     return {"out": str(out), "best": str(out / "best"), "history": history}
