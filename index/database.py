@@ -1,6 +1,7 @@
 """A place database: a folder with a manifest, a SQLite file of places and a FAISS snapshot.
 
-    manifest.json               format, encoder identity (name, version, config, config_hash, dim), rerank
+    manifest.json               format, encoder identity (name, version, config, config_hash, dim, and the
+                                checkpoint folder of a learned encoder given one), rerank
     places.sqlite               WAL mode; the source of truth (see `lidarplace.index.store`)
     vectors-g<generation>.faiss FAISS snapshot of generation <generation> (see `lidarplace.index.vectors`)
     writer.lock                 flock held by the one writer

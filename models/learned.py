@@ -97,6 +97,7 @@ class LearnedEncoder(Encoder):
     def __init__(self, checkpoint: str | Path | None = None, weights: str | None = None, device: str = "cpu",
                  **options: Any):
         loaded = self._load(checkpoint, weights)
+        self.checkpoint_folder = None if checkpoint is None else str(Path(checkpoint).resolve())
         preprocess = dict(options.pop("preprocess", {}))
         view = {key: options.pop(key) if key in options else preprocess.pop(key)
                 for key in self.view_options if key in options or key in preprocess}
@@ -125,6 +126,13 @@ class LearnedEncoder(Encoder):
             self.load_weights(loaded.state_dict(), loaded.folder)
         self.device = torch.device(device)
         self.network.to(self.device).eval()
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        """With the folder of a `checkpoint` given, so that a database's manifest names it (its weights are in the
+        config hash already)."""
+        identity = super().identity
+        return identity if self.checkpoint_folder is None else {**identity, "checkpoint": self.checkpoint_folder}
 
     def with_view(self, preprocess: dict[str, Any], view: dict[str, Any]) -> dict[str, Any]:
         """The preprocess config with the view options given (encoders with view options override this)."""

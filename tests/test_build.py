@@ -137,6 +137,8 @@ def test_a_database_built_from_a_checkpoint_is_located_with_its_encoder_option(s
     result, _ = build("--sequence", sequence, "--db", tmp_path / "db", "--encoder", "bspr", "--every", 50,
                       "--option", f"checkpoint={tmp_path / 'ckpt'}", "--no-rerank")
     assert result.exit_code == 0, result.output
+    manifest = json.loads((tmp_path / "db" / "manifest.json").read_text())
+    assert manifest["encoder"]["checkpoint"] == str((tmp_path / "ckpt").resolve())  # the weights: config_hash
     scan = sequence / "velodyne" / "000100.bin"
     refused = runner.invoke(app, ["locate", str(scan), "--db", str(tmp_path / "db"), "--verify-top", "0"])
     assert refused.exit_code == 2 and "--encoder-option checkpoint=FOLDER" in refused.output
