@@ -25,8 +25,10 @@ class EncoderIdentity(BaseModel):
     name: str
     version: str
     config: dict[str, Any]
-    config_hash: str
+    config_hash: str = Field(description="sha256 of the config and, for a learned encoder, its weights' bytes.")
     dim: int
+    checkpoint: str | None = Field(None, description="The checkpoint folder the database was built from, where "
+                                   "one was given (its weights are in config_hash); none: the bundled weights.")
 
 
 class DatabaseInfo(BaseModel):
@@ -117,7 +119,7 @@ class QueryResult(BaseModel):
                                               "where the query asked for a preview.")
 
 
-JobKind = Literal["build", "evaluate", "calibrate", "train"]
+JobKind = Literal["build", "evaluate", "calibrate", "train", "adapt"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled", "interrupted"]
 
 
@@ -188,9 +190,21 @@ class TrainParams(BaseModel):
     validation_queries_from: float | None = Field(None, ge=0)
 
 
+class AdaptParams(BaseModel):
+    """Fine-tune the bundled bspr weights on the user's own drives (`lidarplace adapt`); the result's
+    `checkpoint`, or `"job:ID"`, is a `checkpoint` option of bspr where the adapted weights won."""
+
+    sequences: list[str] = Field(min_length=1, description="Drives of one sensor with a pose and a time for every "
+                                 "frame (loop-closed poses), under the job roots.")
+    config: dict[str, Any] = Field({}, description="AdaptConfig fields (`lidarplace config show adapt`: epochs, "
+                                   "max_steps, min_steps, batch_size, drift_pairs, min_check_revisits, ...); a field "
+                                   "left out keeps its default.")
+
+
 class JobCreate(BaseModel):
     kind: JobKind
-    params: dict[str, Any] = Field(description="BuildParams, EvaluateParams, CalibrateParams or TrainParams.")
+    params: dict[str, Any] = Field(description="BuildParams, EvaluateParams, CalibrateParams, TrainParams or "
+                                               "AdaptParams.")
 
 
 class Job(BaseModel):

@@ -15,10 +15,13 @@ from test_service_support import street_scan, write_street
 
 from lidarplace.index import PlaceDatabase
 from lidarplace.localisation.place_scans import PlaceScans
+from lidarplace.models.checkpoint import save_checkpoint
 from lidarplace.models.encoder import get_encoder
 from lidarplace.scans.io import read_scan, write_pcd
+from lidarplace.scans.synthetic import simulate
 from lidarplace.service.app import create_app
 from lidarplace.service.auth import create_api_key, hash_key
+from lidarplace.service.jobs.store import JOBS_DB, JobStore
 from lidarplace.service.settings import Settings
 
 
@@ -358,6 +361,44 @@ def test_a_train_job_fine_tunes_the_bundled_weights(service):
     assert config["training"]["config"]["negative_radius"] == 4.0 and config["config"]["network"]["dim"] == 256
     refused = service.post("/v1/jobs", json={"kind": "train", "params": params | {"init": "/etc"}})
     assert_error(refused, 403, "forbidden", "outside the job roots")
+
+
+def test_an_adapt_job_refuses_a_drive_without_revisits_and_says_how_many(service):
+    simulate("campus", 3, 1, 20, "vlp16", service.data / "sequences/short", progress=False)  # no revisit
+    refused = service.post("/v1/jobs", json={"kind": "adapt", "params": {"sequences": ["short/00"],
+                                                                         "config": {"epochs": 0, "fly": 1}}})
+    assert_error(refused, 422, "invalid_request", "config of an adapt job", "epochs", "fly")
+    assert_error(service.post("/v1/jobs", json={"kind": "adapt", "params": {"sequences": []}}), 422,
+                 "invalid_request", "sequences")
+    job = service.post("/v1/jobs", json={"kind": "adapt", "params": {"sequences": ["short/00"]}}).json()
+    done = wait_for(service, job["id"])
+    assert done["state"] == "failed" and done["error"].startswith("AdaptError:"), done
+    assert "too few revisit queries" in done["error"] and "0 at 30 s" in done["error"] and "at least 9" in done["error"]
+    for name, status, words in ((f"job:{job['id']}", 409, ("adapt job is failed", "too few")),
+                                ("job:nope", 422, ("adapt or train job",))):
+        refused = service.post("/v1/databases", json={"name": "a", "encoder": "bspr", "options": {"checkpoint": name}})
+        assert_error(refused, status, "conflict" if status == 409 else "invalid_request", *words)
+    assert not (service.data / "databases/a").exists()
+
+
+def test_a_checkpoint_named_job_id_is_the_adapt_jobs_adapted_weights(service):
+    tiny = get_encoder("bspr", weights="random", dim=32, bev_width=16, point_width=16, clusters=4, voxel_width=8,
+                       heads=2, preprocess={"points": 256, "max_voxels": 2048})
+    folder = service.data / "jobs/done/adapted/best"
+    save_checkpoint(folder, "bspr", {"preprocess": tiny.preprocess, "network": tiny.config["network"]},
+                    tiny.network.state_dict())
+    store = JobStore(service.data / JOBS_DB)
+    won, kept = (store.create("adapt", {"sequences": ["drive"], "config": {}}) for _ in range(2))
+    store.finish(won["id"], "succeeded", result={"checkpoint": str(folder), "adapted_weights": str(folder)})
+    store.finish(kept["id"], "succeeded", result={"checkpoint": None, "adapted_weights": str(folder),
+                                                  "build_job": {"options": {"fov_deg": 70.4}}})
+    refused = service.post("/v1/databases", json={"name": "a", "options": {"checkpoint": f"job:{kept['id']}"}})
+    assert_error(refused, 409, "conflict", "kept the bundled weights", "'fov_deg': 70.4", str(folder))
+    created = service.post("/v1/databases", json={"name": "a", "options": {"checkpoint": f"job:{won['id']}"}})
+    assert created.status_code == 201, created.text
+    assert created.json()["encoder"]["checkpoint"] == str(folder.resolve()) and created.json()["encoder"]["dim"] == 32
+    sidecar = json.loads((service.data / "databases/a/service.json").read_text())
+    assert sidecar["options"] == {"checkpoint": str(folder.resolve())}  # the folder, not the name, is kept
 
 
 def test_cancel_a_queued_job(service):

@@ -18,6 +18,7 @@ import pytest
 from test_service_support import Server, street_scan, write_street
 
 from lidarplace.clients.client import ApiError, AsyncLidarplaceClient, LidarplaceClient
+from lidarplace.scans.synthetic import simulate
 from lidarplace.service.auth import hash_key
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,6 +218,52 @@ def test_build_in_flight_queries_go_on_writes_wait_restart_interrupts(tmp_path):
             assert client.get_database("a").places == 203  # continued, nothing stored twice
     finally:
         server.stop()
+
+
+# the smallest budget: one epoch of two steps; two revisit pairs registered to check the poses
+TINY_ADAPT = {"epochs": 1, "min_steps": 1, "max_steps": 2, "batch_size": 4, "drift_pairs": 2}
+
+
+def test_an_adapt_job_through_serve_and_a_database_built_from_its_weights(tmp_path):
+    # 70 frames of a campus loop: 12 revisit queries 10 s apart, 8 to check on, 4 to train on
+    simulate("campus", 3, 1, 70, "vlp16", tmp_path / "var/sequences/drive", progress=False)
+    with Server(tmp_path / "var", **SERVER_SETTINGS) as server, LidarplaceClient(server.url, api_key=KEY) as client:
+        cancelled = client.submit_job("adapt", sequences=["drive/00"], config=TINY_ADAPT)
+        wait_state(client, cancelled.id, lambda j: j.state == "running" and j.progress > 0 and j.message)
+        pid = sqlite3.connect(tmp_path / "var/jobs.sqlite").execute(
+            "SELECT pid FROM jobs WHERE id = ?", (cancelled.id,)).fetchone()[0]
+        assert client.cancel_job(cancelled.id).state == "cancelled" and worker_gone(pid)
+
+        job = client.submit_job("adapt", sequences=["drive/00"], config=TINY_ADAPT)
+        done = client.wait_job(job.id, timeout=120, poll=0.2)
+        assert done.state == "succeeded" and done.progress == 1, done.error
+        result = done.result
+        assert {"checkpoint", "adapted_weights", "ranking", "bundled", "adapted", "reasons", "check_revisits",
+                "build_job", "drives", "epochs"} <= result.keys()
+        assert result["check_revisits"] == 8 and len(result["epochs"]) == 1
+        assert any("revisit queries to train on" in reason for reason in result["reasons"])
+        assert result["drives"][0]["time_exclusion_s"] == 10.0
+        assert {"adapt.json", "validation.png", "adapted/best/model.safetensors"} <= set(done.artifacts)
+        assert not [name for name in done.artifacts if name.startswith(("train/", "cache/"))]  # scratch removed
+        assert json.loads(client.get_artifact(job.id, "adapt.json"))["reasons"] == result["reasons"]
+        assert client.get_artifact(job.id, "validation.png").startswith(b"\x89PNG")
+
+        if result["checkpoint"] is None:  # the bundled weights won: the job's name for its checkpoint is refused
+            with pytest.raises(ApiError, match="kept the bundled weights") as refused:
+                client.create_database("refused", "bspr", {"checkpoint": f"job:{job.id}"})
+            assert refused.value.status == 409
+            weights = result["adapted_weights"]
+        else:
+            assert result["build_job"]["options"] == {"checkpoint": f"job:{job.id}"}
+            weights = f"job:{job.id}"
+        created = client.create_database("adapted", "bspr", {"checkpoint": weights})
+        assert created.encoder.checkpoint == result["adapted_weights"]
+        build = client.submit_job("build", sequence="drive/00", database="adapted", every=5)
+        built = client.wait_job(build.id, timeout=60, poll=0.2)
+        assert built.state == "succeeded" and built.result["added"] == 14, built.error
+        scan = tmp_path / "var/sequences/drive/00/velodyne/000035.bin"
+        answer = client.query("adapted", scan, top_n=3)
+        assert len(answer.matches) == 3 and answer.matches[0].frame == 35
 
 
 def test_sixty_seconds_of_queries_while_databases_are_built_deleted_and_changed(tmp_path):

@@ -1,10 +1,11 @@
 """What each kind of job does, given validated parameters. A kind is (parameter schema, run, database it
-writes or None); adding one here is all a new kind (calibrate, train) needs."""
+writes or None, a check at submission); adding one here is all a new kind (calibrate, train, adapt) needs."""
 
 from __future__ import annotations
 
 import json
 import re
+import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,9 +24,9 @@ from lidarplace.models.encoder import DEFAULT_ENCODER, Encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
-from lidarplace.service.errors import Conflict
+from lidarplace.service.errors import Conflict, Unprocessable
 from lidarplace.service.jobs.paths import confined
-from lidarplace.service.schemas import BuildParams, CalibrateParams, EvaluateParams, TrainParams
+from lidarplace.service.schemas import AdaptParams, BuildParams, CalibrateParams, EvaluateParams, TrainParams
 from lidarplace.service.settings import Settings
 
 Progress = Callable[[float, str], None]
@@ -44,6 +45,7 @@ class Kind:
     run: Callable[[BaseModel, Context], dict]
     sequences: Callable[[BaseModel], list[str]]  # the paths to confine
     writes: Callable[[BaseModel], str | None]  # the database it writes, for one writer at a time
+    check: Callable[[BaseModel, Settings], object] | None = None  # refuses at submission what would fail the job
 
 
 def build_encoder(params: BuildParams, settings: Settings) -> Encoder:
@@ -142,11 +144,48 @@ def run_train(params: TrainParams, context: Context) -> dict:
     return json.loads(json.dumps(train(config, log=log), default=str))
 
 
+def adapt_config(params: AdaptParams, settings: Settings | None = None):
+    """The AdaptConfig of the job's `config`; 422 for a field adapt does not have or a bad value."""
+    from lidarplace.training.adapt import AdaptConfig, AdaptError
+
+    try:
+        return AdaptConfig.model_validate(params.config)
+    except AdaptError as error:
+        raise Unprocessable(f"config of an adapt job: {error}") from None
+
+
+# what adapt leaves in its folder only to train: the drives' training parts (copies of their scans) and a cache
+ADAPT_SCRATCH = ("train", "cache")
+
+
+def run_adapt(params: AdaptParams, context: Context) -> dict:
+    """`lidarplace adapt` into the job's artifacts: adapt.json, validation.png and the adapted weights
+    (adapted/best); the result is adapt's summary, the report's drives and epochs, and the params of a build
+    job that uses what adapt chose."""
+    from lidarplace.training.adapt import REPORT, adapt
+
+    config = adapt_config(params)
+    sequences = [confined(path, context.settings.roots) for path in params.sequences]
+    try:
+        summary = adapt(sequences, context.artifacts, config, progress=context.progress)
+    finally:
+        for scratch in ADAPT_SCRATCH:
+            shutil.rmtree(context.artifacts / scratch, ignore_errors=True)
+    report = json.loads((context.artifacts / REPORT).read_text())
+    options = {"checkpoint": f"job:{context.artifacts.name}"} if summary["checkpoint"] else dict(report["view"])
+    result = {**summary, "build_job": {"encoder": "bspr", "options": options, "rerank": summary["ranking"] != "cosine"},
+              "sensor": report["sensor"], "steps_per_epoch": report["steps_per_epoch"], "drives": report["drives"],
+              "epochs": report["epochs"],
+              "artifacts": sorted(path.name for path in context.artifacts.iterdir() if path.name != "worker.log")}
+    return json.loads(json.dumps(result, default=str))
+
+
 KINDS: dict[str, Kind] = {
-    "build": Kind(BuildParams, run_build, lambda p: [p.sequence], lambda p: p.database),
+    "build": Kind(BuildParams, run_build, lambda p: [p.sequence], lambda p: p.database, build_encoder),
     "evaluate": Kind(EvaluateParams, run_evaluate, evaluate_sequences, lambda p: None),
     "calibrate": Kind(CalibrateParams, run_calibrate, lambda p: [p.sequence], lambda p: p.database),
     "train": Kind(TrainParams, run_train,
                   lambda p: [*p.sequences, *p.validation, *([p.init] if p.init not in (None, "bundled") else [])],
                   lambda p: None),
+    "adapt": Kind(AdaptParams, run_adapt, lambda p: p.sequences, lambda p: None, adapt_config),
 }

@@ -14,10 +14,9 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from lidarplace.service.errors import Conflict, NotFound, Unprocessable
-from lidarplace.service.jobs.kinds import KINDS, build_encoder
+from lidarplace.service.jobs.kinds import KINDS
 from lidarplace.service.jobs.paths import confined
-from lidarplace.service.jobs.store import FINAL, JobStore
-from lidarplace.service.jobs.worker import JOBS_DB
+from lidarplace.service.jobs.store import FINAL, JOBS_DB, JobStore
 from lidarplace.service.settings import Settings
 from lidarplace.service.threads import child_environment
 
@@ -120,8 +119,8 @@ class JobManager:
             raise Unprocessable(f"params of a {kind_name} job: {problems}") from None
         for path in kind.sequences(params):
             confined(path, self.settings.roots)
-        if kind_name == "build":
-            build_encoder(params, self.settings)
+        if kind.check is not None:
+            kind.check(params, self.settings)
         return self.store.create(kind_name, params.model_dump())
 
     def get(self, job_id: str) -> dict:

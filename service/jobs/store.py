@@ -24,6 +24,7 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, created);
 """
+JOBS_DB = "jobs.sqlite"  # in the data directory
 FINAL = ("succeeded", "failed", "cancelled", "interrupted")
 FIELDS = ("id", "kind", "state", "params", "progress", "message", "result", "error", "created", "started",
           "finished", "pid")

@@ -11,11 +11,10 @@ import traceback
 
 from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.service.jobs.kinds import KINDS, Context
-from lidarplace.service.jobs.store import JobStore
+from lidarplace.service.jobs.store import JOBS_DB, JobStore
 from lidarplace.service.settings import Settings
 
 PR_SET_PDEATHSIG = 1
-JOBS_DB = "jobs.sqlite"
 
 
 def die_with_parent() -> None:
