@@ -19,6 +19,7 @@ COPY lidarplace lidarplace
 COPY scans scans
 COPY models models
 COPY index index
+COPY localisation localisation
 COPY evaluation evaluation
 COPY training training
 COPY service service

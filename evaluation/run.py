@@ -71,6 +71,14 @@ def evaluate(protocol: Protocol, sequences: list[Sequence], out: Path, encoder: 
     return result
 
 
+def headline(result: dict) -> dict:
+    """recall@1, max-F1 and the protocol's warnings of a result: of the one pair where one pair was scored."""
+    pairs = result.get("pairs", [])
+    figures = pairs[0] if len(pairs) == 1 else result
+    warnings = result.get("warnings", [warning for pair in pairs for warning in pair["warnings"]])
+    return {"recall_at_1": figures.get("recall_at_1"), "max_f1": figures.get("max_f1"), "warnings": warnings}
+
+
 def _encode_all(encoder: Encoder, sequences: list[Sequence], keep_payloads: bool, ray, workers, progress: bool,
                 encoded: Callable[[int, int], None] | None) -> list[tuple]:
     total, done, pairs = sum(len(s) for s in sequences), 0, []

@@ -14,7 +14,7 @@ from pydantic import BaseModel
 
 from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.report import summary_lines
-from lidarplace.evaluation.run import evaluate
+from lidarplace.evaluation.run import evaluate, headline
 from lidarplace.evaluation.scoring import EvaluationError
 from lidarplace.index.build import build_database
 from lidarplace.index.database import read_manifest
@@ -100,8 +100,7 @@ def run_evaluate(params: EvaluateParams, context: Context) -> dict:
                       ray=context.settings.ray_address, workers=context.settings.ray_workers, progress=False,
                       encoded=lambda done, total: context.progress(0.95 * done / total,
                                                                    f"encoded {done} of {total} frames"))
-    return {"protocol": protocol.name, "summary": summary_lines(result), "warnings": result["warnings"],
-            "recall_at_1": result.get("recall_at_1"), "max_f1": result.get("max_f1"),
+    return {"protocol": protocol.name, "summary": summary_lines(result), **headline(result),
             "artifacts": sorted(path.name for path in context.artifacts.iterdir())}
 
 
