@@ -135,6 +135,27 @@ def test_an_evaluation_submitted_with_the_key_shows_its_progress_and_report(page
     page.screenshot(path=SCREENSHOTS / "ui-jobs.png", full_page=True)
 
 
+def test_the_jobs_form_offers_adapt_which_says_why_it_refuses_the_demo_and_shows_a_result(page):
+    page.locator("#api-key").fill(KEY)
+    page.locator("#api-key").press("Tab")
+    expect(page.locator("#job-kind option[value=adapt]")).to_have_count(1)
+    page.locator("#job-kind").select_option("adapt")
+    expect(page.locator("#job-params")).to_have_value(re.compile('"sequences"'))
+    page.locator("#job-form button").click()
+    expect(page.locator("#jobs-status")).to_contain_text("submitted")
+    refused = page.locator("#jobs tbody tr").first  # the demo's 10 frames revisit nothing
+    expect(refused).to_have_attribute("data-state", "failed", timeout=120_000)
+    expect(refused).to_contain_text("too few revisit queries")
+    page.evaluate("""() => showAdapt({id: "j1", result: {checkpoint: null, check_revisits: 8, ranking: "cosine",
+        bundled: {recall_at_1: 0.75, max_f1: 0.8}, adapted: {recall_at_1: 0.5, max_f1: 0.6},
+        reasons: ["scene 51 m across", "bundled weights kept: ..."],
+        build_job: {encoder: "bspr", options: {}, rerank: false}}})""")
+    expect(page.locator("#adapt-title")).to_have_text("adaptation j1: the bundled weights stay")
+    expect(page.locator("#adapt-figures")).to_contain_text("bundled recall@1 75.0%, max-F1 0.800")
+    expect(page.locator("#adapt-reasons li")).to_have_count(2)
+    expect(page.locator("#adapt-use")).to_contain_text("rerank false")
+
+
 def test_the_text_passes_axe_cores_contrast_check(page):
     page.add_script_tag(path=axe_script())
     result = page.evaluate("axe.run(document, {runOnly: ['color-contrast']})")

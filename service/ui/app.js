@@ -277,6 +277,8 @@ const JOB_EXAMPLES = {
   build: { sequence: "demo/01", database: "demo-01" },
   calibrate: { database: "demo", sequence: "demo/01" },
   train: { encoder: "bspr", sequences: ["demo/00"], epochs: 1 },
+  // the demo's 10 frames have no revisit: adapt refuses them and says what a drive needs
+  adapt: { sequences: ["demo/00"], config: { epochs: 4, max_steps: 20, batch_size: 8 } },
 };
 const shownReports = new Set();
 const OUTCOME_COLOURS = { TP: "#2a7d2a", FP: "#a40000", FN: "#b34a00", TN: "#4a4a4a", ignored: "#9a9a9a" };
@@ -326,9 +328,9 @@ async function pollJobs() {
     bar.setAttribute("aria-label", `progress of job ${job.id}`);
     row.insertCell().append(bar, ` ${Math.round(100 * job.progress)}%`);
     row.insertCell().textContent = job.error || job.message || "";
-    if (job.kind === "evaluate" && job.state === "succeeded" && !shownReports.has(job.id)) {
+    if (job.kind in REPORTS && job.state === "succeeded" && !shownReports.has(job.id)) {
       shownReports.add(job.id);
-      showReport(job);
+      REPORTS[job.kind](job);
     }
   }
   if (jobs.some((job) => job.state === "queued" || job.state === "running")) {
@@ -355,6 +357,33 @@ async function showReport(job) {
   const queries = await artifact(job, "queries.csv");
   if (queries.ok) drawOutcomes(await queries.text());
 }
+
+function percent(value) {
+  return value === null || value === undefined ? "none" : `${(100 * value).toFixed(1)}%`;
+}
+
+async function showAdapt(job) {
+  const result = job.result;
+  $("adapt-report").hidden = false;
+  $("adapt-title").textContent = `adaptation ${job.id}: ` +
+    (result.checkpoint ? "the adapted weights won" : "the bundled weights stay");
+  const figures = (name, scores) => `${name} recall@1 ${percent(scores.recall_at_1)}, max-F1 ` +
+    `${scores.max_f1 === null || scores.max_f1 === undefined ? "none" : scores.max_f1.toFixed(3)}`;
+  $("adapt-figures").textContent = `on the ${result.check_revisits} revisit queries held out to check: ` +
+    `${figures("bundled", result.bundled)}; ${figures("adapted", result.adapted)}; ranking ${result.ranking}`;
+  $("adapt-reasons").replaceChildren(...result.reasons.map((reason) => {
+    const item = document.createElement("li");
+    item.textContent = reason;
+    return item;
+  }));
+  const build = result.build_job || {};
+  $("adapt-use").textContent = `a build job with encoder ${build.encoder || "bspr"}, options ` +
+    `${JSON.stringify(build.options || {})} and rerank ${build.rerank} uses what it chose`;
+  const curve = await artifact(job, "validation.png");
+  if (curve.ok) $("adapt-curve").src = URL.createObjectURL(await curve.blob());
+}
+
+const REPORTS = { evaluate: showReport, adapt: showAdapt };
 
 function artifact(job, name) {
   return fetch(`/v1/jobs/${job.id}/artifacts/${name}`, { headers: withKey() });
