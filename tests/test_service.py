@@ -370,7 +370,9 @@ def test_an_adapt_job_refuses_a_drive_without_revisits_and_says_how_many(service
     assert_error(refused, 422, "invalid_request", "config of an adapt job", "epochs", "fly")
     assert_error(service.post("/v1/jobs", json={"kind": "adapt", "params": {"sequences": []}}), 422,
                  "invalid_request", "sequences")
-    job = service.post("/v1/jobs", json={"kind": "adapt", "params": {"sequences": ["short/00"]}}).json()
+    needs = {"min_check_revisits": 8, "min_train_revisits": 1}
+    params = {"sequences": ["short/00"], "config": needs}
+    job = service.post("/v1/jobs", json={"kind": "adapt", "params": params}).json()
     done = wait_for(service, job["id"])
     assert done["state"] == "failed" and done["error"].startswith("AdaptError:"), done
     assert "too few revisit queries" in done["error"] and "0 at 30 s" in done["error"] and "at least 9" in done["error"]

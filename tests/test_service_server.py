@@ -221,7 +221,8 @@ def test_build_in_flight_queries_go_on_writes_wait_restart_interrupts(tmp_path):
 
 
 # the smallest budget: one epoch of two steps; two revisit pairs registered to check the poses
-TINY_ADAPT = {"epochs": 1, "min_steps": 1, "max_steps": 2, "batch_size": 4, "drift_pairs": 2}
+TINY_ADAPT = {"epochs": 1, "min_steps": 1, "max_steps": 2, "batch_size": 4, "drift_pairs": 2, "min_check_revisits": 8,
+              "min_train_revisits": 1}
 
 
 def test_an_adapt_job_through_serve_and_a_database_built_from_its_weights(tmp_path):
