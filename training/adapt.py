@@ -63,9 +63,9 @@ class AdaptConfig(Config):
                                                             "held out as the check part")
     min_check_revisits: int = Field(8, ge=1, description="revisit queries the check part needs at least")
     min_train_revisits: int = Field(1, ge=0, description="revisit queries the training part needs at least")
-    epochs: int = Field(8, ge=1, description="epochs at most")
+    epochs: int = Field(10, ge=1, description="epochs at most")
     patience: int = Field(2, ge=0, description="stop after this many epochs without a better check score")
-    steps_per_revisit: float = Field(2.0, gt=0, description="steps an epoch for each revisit query of the "
+    steps_per_revisit: float = Field(4.0, gt=0, description="steps an epoch for each revisit query of the "
                                                             "training part, within min_steps and max_steps")
     min_steps: int = Field(10, ge=1, description="steps an epoch at least")
     max_steps: int = Field(40, ge=1, description="steps an epoch at most")
@@ -75,6 +75,8 @@ class AdaptConfig(Config):
     max_drift_m: float = Field(1.0, gt=0, description="median metres by which registration may move a revisit "
                                                       "pair away from what the poses say")
     drift_pairs: int = Field(20, ge=1, description="revisit pairs registered to check the poses")
+    min_f1_gain: float = Field(0.05, ge=0, description="max-F1 gain on the check part that counts as better "
+                                                        "without a recall@1 gain of a revisit or more")
     seed: int = Field(0, description="seed of the batch draws")
 
 
@@ -117,10 +119,10 @@ def cut_drive(sequence: Sequence, config: AdaptConfig) -> Drive:
 
 
 def scene_radii(positions: np.ndarray) -> dict:
-    """Loss radii for the scene's size: negatives within a third of its extent (at most bspr's 20 m), coarse
+    """Loss radii for the scene's size: negatives beyond a quarter of its extent (at most bspr's 20 m), coarse
     losses only where the scene is larger than their 50 m negatives twice over."""
     extent = float(np.linalg.norm(positions[:, :2].max(axis=0) - positions[:, :2].min(axis=0)))
-    negative = float(np.clip(extent / 3, 5.0, 20.0))
+    negative = float(np.clip(extent / 4, 5.0, 20.0))
     return {"positive_radius": 3.0, "negative_radius": negative,
             "coarse_weight": 1.0 if extent > 100.0 else 0.0, "extent_m": extent}
 
@@ -175,10 +177,13 @@ def _score(figures: dict) -> float:
     return (figures["recall_at_1"] + figures["max_f1"]) / 2
 
 
-def _beats(adapted: dict, bundled: dict) -> bool:
-    """Adapted figures at least as good in both recall@1 and max-F1, and better in one."""
-    keys = ("recall_at_1", "max_f1")
-    return all(adapted[k] >= bundled[k] - 1e-9 for k in keys) and any(adapted[k] > bundled[k] + 1e-9 for k in keys)
+def _beats(adapted: dict, bundled: dict, check_revisits: int, min_f1_gain: float) -> bool:
+    """Adapted figures no lower in recall@1 and max-F1, and better by more than noise: at least one more check
+    revisit found first, or max-F1 up by `min_f1_gain`."""
+    recall_gain, f1_gain = adapted["recall_at_1"] - bundled["recall_at_1"], adapted["max_f1"] - bundled["max_f1"]
+    if recall_gain < -1e-9 or f1_gain < -1e-9:
+        return False
+    return recall_gain >= 1 / check_revisits - 1e-9 or f1_gain >= min_f1_gain - 1e-9
 
 
 def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
@@ -237,7 +242,7 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
         coarse_weight=radii["coarse_weight"], seed=config.seed, cache=cache, resume=False, progress=False)
     train(training, log=log, validate=validate)
     best = max(reversed(history), key=lambda scores: scores["score"])  # the latest of ties, as train saves it
-    adapted_wins = _beats(best, bundled)
+    adapted_wins = _beats(best, bundled, sum(d.check_revisits for d in drives), config.min_f1_gain)
     reasons = _reasons(drives, radii, view, steps, bundled, best, adapted_wins)
     chosen = best if adapted_wins else bundled
     summary = {
@@ -279,7 +284,8 @@ def _reasons(drives: list[Drive], radii: dict, view: dict, steps: int, bundled: 
                f"the bundled weights' {bundled['recall_at_1']:.3f} and {bundled['max_f1']:.3f} "
                f"({bundled['ranking']})")
     reasons.append(f"adapted weights kept: {figures}" if adapted_wins else
-                   f"bundled weights kept: the adapted weights do not beat them on the check part, {figures}")
+                   f"bundled weights kept: the adapted weights do not beat them on the check part by more than "
+                   f"noise (one more revisit found, or max-F1 up by min_f1_gain; neither lower), {figures}")
     return reasons
 
 
