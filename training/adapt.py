@@ -221,9 +221,15 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
     cache = out / "cache"
     frames = load_frames([d.sequence.path for d in drives], bundled_encoder, cache, progress=False)
     say(0.05, "scoring the bundled weights on the check part")
-    bundled = _scores(bundled_encoder, frames, drives)
+    bundled = {**_scores(bundled_encoder, frames, drives), "view": view}
+    if view:  # the bundled weights were trained all around: across a narrow view they may do worse
+        all_around = get_encoder("bspr")
+        around = _scores(all_around, load_frames([d.sequence.path for d in drives], all_around, cache,
+                                                 progress=False), drives)
+        if around["score"] > bundled["score"]:
+            bundled = {**around, "view": {}}
     log(f"bundled weights on the check part: recall@1 {bundled['recall_at_1']:.3f}, max-F1 {bundled['max_f1']:.3f} "
-        f"({bundled['ranking']})")
+        f"({bundled['ranking']}{', across the view' if bundled['view'] else ''})")
     history: list[dict] = []
 
     def validate(encoder: LearnedEncoder) -> dict:
@@ -249,7 +255,9 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
         "checkpoint": str(adapted_folder / "best") if adapted_wins else None,
         "adapted_weights": str(adapted_folder / "best"),
         "ranking": chosen["ranking"],
-        "build": _build_hint(adapted_folder / "best" if adapted_wins else None, chosen["ranking"], view),
+        "encoder_options": {"checkpoint": str(adapted_folder / "best")} if adapted_wins else bundled["view"],
+        "build": _build_hint(adapted_folder / "best" if adapted_wins else None, chosen["ranking"],
+                             {} if adapted_wins else bundled["view"]),
         "check_revisits": sum(d.check_revisits for d in drives),
         "bundled": {key: round(bundled[key], 4) for key in ("recall_at_1", "max_f1")},
         "adapted": {key: round(best[key], 4) for key in ("recall_at_1", "max_f1")},
@@ -280,9 +288,10 @@ def _reasons(drives: list[Drive], radii: dict, view: dict, steps: int, bundled: 
                        "30 s apart")
     if view:
         reasons.insert(0, f"a {view['fov_deg']:g} degree field of view: bspr encodes across it")
+    across = ", across the view" if bundled["view"] else (", all around" if view else "")
     figures = (f"recall@1 {best['recall_at_1']:.3f} and max-F1 {best['max_f1']:.3f} ({best['ranking']}) against "
                f"the bundled weights' {bundled['recall_at_1']:.3f} and {bundled['max_f1']:.3f} "
-               f"({bundled['ranking']})")
+               f"({bundled['ranking']}{across})")
     reasons.append(f"adapted weights kept: {figures}" if adapted_wins else
                    f"bundled weights kept: the adapted weights do not beat them on the check part by more than "
                    f"noise (one more revisit found, or max-F1 up by min_f1_gain; neither lower), {figures}")
@@ -290,8 +299,9 @@ def _reasons(drives: list[Drive], radii: dict, view: dict, steps: int, bundled: 
 
 
 def _build_hint(checkpoint: Path | None, ranking: str, view: dict) -> str:
+    """`view`: the bundled weights' view option (a checkpoint carries its own)."""
     options = [f"--option checkpoint={checkpoint}"] if checkpoint else []
-    options += [f"--option fov_deg={view['fov_deg']:g}"] if view and not checkpoint else []
+    options += [f"--option fov_deg={view['fov_deg']:g}"] if view else []
     options += ["--no-rerank"] if ranking == "cosine" else []
     return " ".join(["lidarplace build --sequence DRIVE --db DB", *options])
 

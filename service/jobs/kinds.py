@@ -171,7 +171,7 @@ def run_adapt(params: AdaptParams, context: Context) -> dict:
         for scratch in ADAPT_SCRATCH:
             shutil.rmtree(context.artifacts / scratch, ignore_errors=True)
     report = json.loads((context.artifacts / REPORT).read_text())
-    options = {"checkpoint": f"job:{context.artifacts.name}"} if summary["checkpoint"] else dict(report["view"])
+    options = {"checkpoint": f"job:{context.artifacts.name}"} if summary["checkpoint"] else summary["encoder_options"]
     result = {**summary, "build_job": {"encoder": "bspr", "options": options, "rerank": summary["ranking"] != "cosine"},
               "sensor": report["sensor"], "steps_per_epoch": report["steps_per_epoch"], "drives": report["drives"],
               "epochs": report["epochs"],
