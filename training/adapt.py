@@ -151,7 +151,8 @@ def pose_drift(sequence: Sequence, config: AdaptConfig, extent_m: float, exclusi
 
 
 def _scores(encoder: LearnedEncoder, frames, drives: list[Drive]) -> dict:
-    """Check-part recall@1 and max-F1 of each ranking, the drives' figures weighted by their check revisits."""
+    """Check-part recall@1 and max-F1 of each ranking, the drives' figures weighted by their check revisits, and
+    the `score` of the better ranking (what early stopping follows)."""
     vectors, payloads = encode_frames(encoder, frames.clouds)
     figures = {ranking: {"recall_at_1": 0.0, "max_f1": 0.0} for ranking in RANKINGS}
     total = sum(drive.check_revisits for drive in drives)
@@ -168,19 +169,31 @@ def _scores(encoder: LearnedEncoder, frames, drives: list[Drive]) -> dict:
             weight = drive.check_revisits / total
             figures[ranking]["recall_at_1"] += weight * (result["recall_at_1"] or 0.0)
             figures[ranking]["max_f1"] += weight * (result["max_f1"] or 0.0)
-    best = max(RANKINGS, key=lambda ranking: _score(figures[ranking]))
-    return {**figures, "ranking": best, "recall_at_1": figures[best]["recall_at_1"],
-            "max_f1": figures[best]["max_f1"], "score": _score(figures[best])}
+    return {**figures, "score": max(_score(figures[ranking]) for ranking in RANKINGS)}
 
 
 def _score(figures: dict) -> float:
     return (figures["recall_at_1"] + figures["max_f1"]) / 2
 
 
-def _beats(adapted: dict, bundled: dict, check_revisits: int, min_f1_gain: float) -> bool:
-    """Adapted figures no lower in recall@1 and max-F1, and better by more than noise: at least one more check
-    revisit found first, or max-F1 up by `min_f1_gain`."""
-    recall_gain, f1_gain = adapted["recall_at_1"] - bundled["recall_at_1"], adapted["max_f1"] - bundled["max_f1"]
+def _options(scores: dict, weights: str, view: dict) -> list[dict]:
+    """The weights' rankings as choices, the default (match maps, as a database built with the defaults ranks)
+    first."""
+    return [{"weights": weights, "view": view, "ranking": ranking, **scores[ranking]}
+            for ranking in ("match-map", "cosine")]
+
+
+def _choose(options: list[dict], check_revisits: int, min_f1_gain: float) -> dict:
+    """The first option (the default), unless others beat it by more than noise: then the best of those."""
+    better = [option for option in options[1:] if _beats(option, options[0], check_revisits, min_f1_gain)]
+    return max(better, key=_score) if better else options[0]
+
+
+def _beats(option: dict, baseline: dict, check_revisits: int, min_f1_gain: float) -> bool:
+    """No lower in recall@1 and max-F1, and better by more than noise: at least one more check revisit found
+    first, or max-F1 up by `min_f1_gain`."""
+    recall_gain = option["recall_at_1"] - baseline["recall_at_1"]
+    f1_gain = option["max_f1"] - baseline["max_f1"]
     if recall_gain < -1e-9 or f1_gain < -1e-9:
         return False
     return recall_gain >= 1 / check_revisits - 1e-9 or f1_gain >= min_f1_gain - 1e-9
@@ -221,23 +234,24 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
     cache = out / "cache"
     frames = load_frames([d.sequence.path for d in drives], bundled_encoder, cache, progress=False)
     say(0.05, "scoring the bundled weights on the check part")
-    bundled = {**_scores(bundled_encoder, frames, drives), "view": view}
+    check_revisits = sum(d.check_revisits for d in drives)
+    bundled_scores = _scores(bundled_encoder, frames, drives)
+    options = _options(bundled_scores, "bundled", view)
     if view:  # the bundled weights were trained all around: across a narrow view they may do worse
         all_around = get_encoder("bspr")
-        around = _scores(all_around, load_frames([d.sequence.path for d in drives], all_around, cache,
-                                                 progress=False), drives)
-        if around["score"] > bundled["score"]:
-            bundled = {**around, "view": {}}
+        options += _options(_scores(all_around, load_frames([d.sequence.path for d in drives], all_around, cache,
+                                                            progress=False), drives), "bundled", {})
+    bundled = _choose(options, check_revisits, config.min_f1_gain)
     log(f"bundled weights on the check part: recall@1 {bundled['recall_at_1']:.3f}, max-F1 {bundled['max_f1']:.3f} "
-        f"({bundled['ranking']}{', across the view' if bundled['view'] else ''})")
+        f"({_described(bundled, view)})")
     history: list[dict] = []
 
     def validate(encoder: LearnedEncoder) -> dict:
         scores = _scores(encoder, frames, drives)
         history.append(scores)
-        say(0.05 + 0.9 * len(history) / config.epochs, f"epoch {len(history)}: check recall@1 "
-            f"{scores['recall_at_1']:.3f}, max-F1 {scores['max_f1']:.3f}")
-        return {"recall_at_1": scores["recall_at_1"], "max_f1": scores["max_f1"], "score": scores["score"]}
+        say(0.05 + 0.9 * len(history) / config.epochs, f"epoch {len(history)}: check score {scores['score']:.3f}")
+        best = max(RANKINGS, key=lambda ranking: _score(scores[ranking]))
+        return {**scores[best], "score": scores["score"]}
 
     adapted_folder = out / "adapted"
     training = TrainConfig(
@@ -247,29 +261,30 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
         positive_radius=radii["positive_radius"], negative_radius=radii["negative_radius"],
         coarse_weight=radii["coarse_weight"], seed=config.seed, cache=cache, resume=False, progress=False)
     train(training, log=log, validate=validate)
-    best = max(reversed(history), key=lambda scores: scores["score"])  # the latest of ties, as train saves it
-    adapted_wins = _beats(best, bundled, sum(d.check_revisits for d in drives), config.min_f1_gain)
-    reasons = _reasons(drives, radii, view, steps, bundled, best, adapted_wins)
-    chosen = best if adapted_wins else bundled
+    best_epoch = max(reversed(history), key=lambda scores: scores["score"])  # the latest of ties, as train saves
+    adapted = _choose(_options(best_epoch, str(adapted_folder / "best"), view), check_revisits, config.min_f1_gain)
+    adapted_wins = _beats(adapted, bundled, check_revisits, config.min_f1_gain)
+    reasons = _reasons(drives, radii, view, steps, bundled, adapted, adapted_wins)
+    chosen = adapted if adapted_wins else bundled
     summary = {
-        "checkpoint": str(adapted_folder / "best") if adapted_wins else None,
+        "checkpoint": chosen["weights"] if adapted_wins else None,
         "adapted_weights": str(adapted_folder / "best"),
         "ranking": chosen["ranking"],
-        "encoder_options": {"checkpoint": str(adapted_folder / "best")} if adapted_wins else bundled["view"],
-        "build": _build_hint(adapted_folder / "best" if adapted_wins else None, chosen["ranking"],
-                             {} if adapted_wins else bundled["view"]),
-        "check_revisits": sum(d.check_revisits for d in drives),
+        "encoder_options": {"checkpoint": chosen["weights"]} if adapted_wins else chosen["view"],
+        "build": _build_hint(chosen["weights"] if adapted_wins else None, chosen["ranking"],
+                             {} if adapted_wins else chosen["view"]),
+        "check_revisits": check_revisits,
         "bundled": {key: round(bundled[key], 4) for key in ("recall_at_1", "max_f1")},
-        "adapted": {key: round(best[key], 4) for key in ("recall_at_1", "max_f1")},
+        "adapted": {key: round(adapted[key], 4) for key in ("recall_at_1", "max_f1")},
         "reasons": reasons, "report": str(out / REPORT)}
     report = {**summary, "sensor": sensor, "view": view, "radii": radii, "steps_per_epoch": steps,
               "drives": [{"path": str(d.sequence.path), "frames": len(d.sequence), "cut_s": d.cut_s,
                           "time_exclusion_s": d.exclusion_s,
                           "train_revisits": d.train_revisits, "check_revisits": d.check_revisits,
                           "pose_drift": drift[str(d.sequence.path)]} for d in drives],
-              "bundled_scores": bundled, "epochs": history, "config": config.model_dump()}
+              "choices": options, "epochs": history, "config": config.model_dump()}
     (out / REPORT).write_text(json.dumps(report, indent=2) + "\n")
-    _plot(history, bundled, out / CURVE)
+    _plot(history, bundled_scores, out / CURVE)
     say(1.0, "adapted weights kept" if adapted_wins else "bundled weights kept")
     return summary
 
@@ -288,14 +303,17 @@ def _reasons(drives: list[Drive], radii: dict, view: dict, steps: int, bundled: 
                        "30 s apart")
     if view:
         reasons.insert(0, f"a {view['fov_deg']:g} degree field of view: bspr encodes across it")
-    across = ", across the view" if bundled["view"] else (", all around" if view else "")
     figures = (f"recall@1 {best['recall_at_1']:.3f} and max-F1 {best['max_f1']:.3f} ({best['ranking']}) against "
                f"the bundled weights' {bundled['recall_at_1']:.3f} and {bundled['max_f1']:.3f} "
-               f"({bundled['ranking']}{across})")
+               f"({_described(bundled, view)})")
     reasons.append(f"adapted weights kept: {figures}" if adapted_wins else
                    f"bundled weights kept: the adapted weights do not beat them on the check part by more than "
                    f"noise (one more revisit found, or max-F1 up by min_f1_gain; neither lower), {figures}")
     return reasons
+
+
+def _described(option: dict, view: dict) -> str:
+    return option["ranking"] + (", across the view" if option["view"] else ", all around" if view else "")
 
 
 def _build_hint(checkpoint: Path | None, ranking: str, view: dict) -> str:
