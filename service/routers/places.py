@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
@@ -15,6 +13,7 @@ from lidarplace.service.errors import NotFound, Unprocessable
 from lidarplace.service.routers.common import databases_of, parse_pose, place_info, settings_of
 from lidarplace.service.scans import decode_body, scan_format
 from lidarplace.service.schemas import PlaceInfo, PlaceMetadata, PlacesAdded
+from lidarplace.timing import Stopwatch
 
 router = APIRouter(prefix="/v1/databases/{name}/places", tags=["places"])
 
@@ -76,24 +75,21 @@ def _store(request, name, batch, poses) -> PlacesAdded:
     databases, limit = databases_of(request), settings_of(request).max_points
     with databases.reading(name) as database:
         encoder = databases.encoder(database)
-    decoding = time.perf_counter()
-    scans = [decode_body(data, chosen, limit, source) for data, chosen, source, _ in batch]
-    encoding = time.perf_counter()
-    descriptions = encoder.describe_batch([scan.points for scan in scans])
-    storing = time.perf_counter()
+    watch = Stopwatch()
+    with watch.step("decode"):
+        scans = [decode_body(data, chosen, limit, source) for data, chosen, source, _ in batch]
+    with watch.step("encode"):
+        descriptions = encoder.describe_batch([scan.points for scan in scans])
     places = [Place(session=entry.session, frame=entry.frame, timestamp=entry.timestamp, pose=pose,
                     vector=description.vector, payload=description.payload, source=source)
               for (_, _, source, entry), pose, description in zip(batch, poses, descriptions, strict=True)]
-    with databases.writer(name) as database:
+    with watch.step("store"), databases.writer(name) as database:
         ids = database.add(places)
         kept = PlaceScans(database.path)
         if kept.voxel_size is not None:  # the database keeps place scans for verification: keep these too
             for (_, _, _, entry), scan in zip(batch, scans, strict=True):
                 kept.save(entry.session, entry.frame, scan.xyz, kept.voxel_size)
-    done = time.perf_counter()
-    return PlacesAdded(ids=ids, timings_ms={
-        "decode": 1e3 * (encoding - decoding),
-        "encode": 1e3 * (storing - encoding), "store": 1e3 * (done - storing)})
+    return PlacesAdded(ids=ids, timings_ms=watch.ms)
 
 
 def _place(request: Request, name: str, place_id: int):
