@@ -230,18 +230,19 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
         training_parts.append(part)
     train_revisits = sum(d.train_revisits for d in drives)
     steps = int(np.clip(round(config.steps_per_revisit * train_revisits), config.min_steps, config.max_steps))
-    bundled_encoder = get_encoder("bspr", **view)
     cache = out / "cache"
-    frames = load_frames([d.sequence.path for d in drives], bundled_encoder, cache, progress=False)
     say(0.05, "scoring the bundled weights on the check part")
     check_revisits = sum(d.check_revisits for d in drives)
-    bundled_scores = _scores(bundled_encoder, frames, drives)
-    options = _options(bundled_scores, "bundled", view)
-    if view:  # the bundled weights were trained all around: across a narrow view they may do worse
-        all_around = get_encoder("bspr")
-        options += _options(_scores(all_around, load_frames([d.sequence.path for d in drives], all_around, cache,
-                                                            progress=False), drives), "bundled", {})
+    # across a narrow view first (the sensor's own), then all around, as the bundled weights were trained
+    frames_of, options, curves = {}, [], {}
+    for each in ([view, {}] if view else [view]):
+        encoder = get_encoder("bspr", **each)
+        frames_of[bool(each)] = load_frames([d.sequence.path for d in drives], encoder, cache, progress=False)
+        curves[bool(each)] = _scores(encoder, frames_of[bool(each)], drives)
+        options += _options(curves[bool(each)], "bundled", each)
     bundled = _choose(options, check_revisits, config.min_f1_gain)
+    train_view = bundled["view"]  # fine-tune from the better start
+    frames = frames_of[bool(train_view)]
     log(f"bundled weights on the check part: recall@1 {bundled['recall_at_1']:.3f}, max-F1 {bundled['max_f1']:.3f} "
         f"({_described(bundled, view)})")
     history: list[dict] = []
@@ -255,16 +256,17 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
 
     adapted_folder = out / "adapted"
     training = TrainConfig(
-        encoder="bspr", init=BUNDLED / "bspr", preprocess=view, sequences=training_parts, out=adapted_folder,
+        encoder="bspr", init=BUNDLED / "bspr", preprocess=train_view, sequences=training_parts, out=adapted_folder,
         epochs=config.epochs, patience=config.patience, steps_per_epoch=steps, batch_size=config.batch_size,
         learning_rate=config.learning_rate, anchor_weight=config.anchor_weight, branch_weight=1.0,
         positive_radius=radii["positive_radius"], negative_radius=radii["negative_radius"],
         coarse_weight=radii["coarse_weight"], seed=config.seed, cache=cache, resume=False, progress=False)
     train(training, log=log, validate=validate)
     best_epoch = max(reversed(history), key=lambda scores: scores["score"])  # the latest of ties, as train saves
-    adapted = _choose(_options(best_epoch, str(adapted_folder / "best"), view), check_revisits, config.min_f1_gain)
+    adapted = _choose(_options(best_epoch, str(adapted_folder / "best"), train_view), check_revisits,
+                      config.min_f1_gain)
     adapted_wins = _beats(adapted, bundled, check_revisits, config.min_f1_gain)
-    reasons = _reasons(drives, radii, view, steps, bundled, adapted, adapted_wins)
+    reasons = _reasons(drives, radii, view, train_view, steps, bundled, adapted, adapted_wins)
     chosen = adapted if adapted_wins else bundled
     summary = {
         "checkpoint": chosen["weights"] if adapted_wins else None,
@@ -277,19 +279,20 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
         "bundled": {key: round(bundled[key], 4) for key in ("recall_at_1", "max_f1")},
         "adapted": {key: round(adapted[key], 4) for key in ("recall_at_1", "max_f1")},
         "reasons": reasons, "report": str(out / REPORT)}
-    report = {**summary, "sensor": sensor, "view": view, "radii": radii, "steps_per_epoch": steps,
+    report = {**summary, "sensor": sensor, "view": view, "train_view": train_view, "radii": radii,
+              "steps_per_epoch": steps,
               "drives": [{"path": str(d.sequence.path), "frames": len(d.sequence), "cut_s": d.cut_s,
                           "time_exclusion_s": d.exclusion_s,
                           "train_revisits": d.train_revisits, "check_revisits": d.check_revisits,
                           "pose_drift": drift[str(d.sequence.path)]} for d in drives],
               "choices": options, "epochs": history, "config": config.model_dump()}
     (out / REPORT).write_text(json.dumps(report, indent=2) + "\n")
-    _plot(history, bundled_scores, out / CURVE)
+    _plot(history, curves[bool(train_view)], out / CURVE)
     say(1.0, "adapted weights kept" if adapted_wins else "bundled weights kept")
     return summary
 
 
-def _reasons(drives: list[Drive], radii: dict, view: dict, steps: int, bundled: dict, best: dict,
+def _reasons(drives: list[Drive], radii: dict, view: dict, train_view: dict, steps: int, bundled: dict, best: dict,
              adapted_wins: bool) -> list[str]:
     check = sum(d.check_revisits for d in drives)
     train_revisits = sum(d.train_revisits for d in drives)
@@ -301,8 +304,11 @@ def _reasons(drives: list[Drive], radii: dict, view: dict, steps: int, bundled: 
     if exclusions != [30.0]:
         reasons.append(f"revisits counted {', '.join(f'{e:g}' for e in exclusions)} s apart: the drive has too few "
                        "30 s apart")
-    if view:
+    if train_view:
         reasons.insert(0, f"a {view['fov_deg']:g} degree field of view: bspr encodes across it")
+    elif view:
+        reasons.insert(0, f"a {view['fov_deg']:g} degree field of view, but the bundled weights do better all around "
+                          "than across it on the check part: fine-tuned all around")
     figures = (f"recall@1 {best['recall_at_1']:.3f} and max-F1 {best['max_f1']:.3f} ({best['ranking']}) against "
                f"the bundled weights' {bundled['recall_at_1']:.3f} and {bundled['max_f1']:.3f} "
                f"({_described(bundled, view)})")
