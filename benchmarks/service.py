@@ -7,7 +7,8 @@ Starts uvicorn on 127.0.0.1 (a free port) with its default settings over a tempo
 - `scancontext-N`: N ScanContext places (default 10k and 100k), queried with the 121,618-point KITTI 00 scan
   000094;
 - `demo`: the demo database as `make serve` builds it (place scans and pose model), queried as the README
-  does (default verify_top: one registration, and the map-free pose).
+  does (the default verify_top: up to 3 registrations, stopping at the first that verifies, and the map-free
+  pose).
 For each database and number of clients (and one client sending a query every 0.1 s, `1@10Hz`, as a sensor
 would, where the others send each query as soon as the last is answered) it prints p50, p95 and p99 latency,
 queries a second, the 5xx answers and connection errors, the p50 of the route's own `timings_ms.total` (decode
