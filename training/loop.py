@@ -340,7 +340,7 @@ def train(config: TrainConfig, log: Callable[[str], None] = print,
         torch.save(state, state_path)
         (out / "history.json").write_text(json.dumps(history, indent=2) + "\n")
         _plot(history, out / "training.png")
-        if config.patience and len(scored) > config.patience and max(scored[-config.patience:]) < max(scored):
+        if config.patience and len(scored) - 1 - int(np.argmax(scored)) >= config.patience:  # ties are no better
             log(f"no better validation score in {config.patience} epochs: stopping after epoch {epoch}")
             break
     return {"out": str(out), "best": str(out / "best"), "history": history}
