@@ -24,12 +24,11 @@ import torch
 from accuracy import Frames
 from finetune import score
 
-from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.models.allocator import keep_freed_memory
 from lidarplace.scans.sensor_inference import infer_sensor
 from lidarplace.scans.sensors import get_sensor
 from lidarplace.scans.sequence import open_sequence, slice_sequence
-from lidarplace.training.adapt import AdaptConfig, AdaptError, adapt
+from lidarplace.training.adapt import AdaptConfig, AdaptError, adapt, check_protocol
 
 
 def main() -> None:
@@ -55,8 +54,7 @@ def main() -> None:
     minutes = (time.perf_counter() - started) / 60
     print(json.dumps(result))
     print(f"adapt took {minutes:.1f} minutes")
-    protocol = get_protocol("kitti-logg3d", {"ignore_radius": None, "queries_from": args.until,
-                                             "time_exclusion": args.exclusion})
+    protocol = check_protocol(args.until, args.exclusion)
     print(protocol.describe())
     fov = get_sensor(infer_sensor(sequence)).horizontal_fov_deg
     views = [{}, {"fov_deg": fov}] if fov < 360 else [{}]

@@ -20,12 +20,13 @@ from lidarplace.evaluation.protocols import PRESETS, Protocol, ProtocolError, ge
 from lidarplace.evaluation.report import summary_lines
 from lidarplace.evaluation.retrieval import RetrievalError
 from lidarplace.evaluation.run import evaluate as run_evaluation
+from lidarplace.evaluation.run import sequence_poses
 from lidarplace.evaluation.scoring import EvaluationError
 from lidarplace.index.cluster import ClusterError
 from lidarplace.index.database import RERANK_CANDIDATES
 from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError
 from lidarplace.scans.poses import read_kitti_poses, read_times
-from lidarplace.scans.sequence import Sequence, SequenceError, open_sequence
+from lidarplace.scans.sequence import SequenceError, open_sequence
 
 EVALUATION_ERRORS = (ProtocolError, GroundTruthError, EvaluationError, RetrievalError, EncoderError,
                      SequenceError, ClusterError, *INPUT_ERRORS)
@@ -42,12 +43,6 @@ def _exit_on_bad_input():
     except (*EVALUATION_ERRORS, UsageError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from None
-
-
-def _poses(sequence: Sequence) -> np.ndarray:
-    if sequence.poses is None:
-        raise UsageError(f"{sequence.path}: the sequence has no poses; ground truth needs one pose per frame")
-    return sequence.poses
 
 
 def _times(times: np.ndarray | None, frames: int, frame_period: float | None, source: Path) -> np.ndarray:
@@ -69,7 +64,7 @@ def _pose_track(sequence: Path | None, poses_file: Path | None, times_file: Path
         raise UsageError("--times goes with --poses; a sequence folder brings its own times.txt")
     if sequence is not None:
         opened = open_sequence(sequence)
-        return sequence, _poses(opened), opened.times
+        return sequence, sequence_poses(opened), opened.times
     return poses_file.parent, read_kitti_poses(poses_file), read_times(times_file) if times_file else None
 
 

@@ -60,11 +60,11 @@ def evaluate(protocol: Protocol, sequences: list[Sequence], out: Path, encoder: 
     if within:
         sequence = sequences[0]
         search = search_for(sequence.name, sequence.name) if search_for else None
-        result = evaluate_within_sequence(vectors[0], _poses(sequence), _times(sequence, frame_period), protocol,
-                                          search)
+        result = evaluate_within_sequence(vectors[0], sequence_poses(sequence), _times(sequence, frame_period),
+                                          protocol, search)
         data["times"] = "times.txt" if sequence.times is not None else f"every {frame_period} s"
     else:
-        sessions = [Session(s.name, v, _poses(s)) for s, v in zip(sequences, vectors, strict=True)]
+        sessions = [Session(s.name, v, sequence_poses(s)) for s, v in zip(sequences, vectors, strict=True)]
         pair_search = (lambda db, query: search_for(db.name, query.name)) if search_for else None
         result = evaluate_session_pairs(sessions, protocol, None if all_pairs else [(0, 1)], pair_search)
     write_report(out, result, build_manifest(protocol, data, source))
@@ -97,7 +97,7 @@ def _load_descriptors(path: Path) -> np.ndarray:
         raise EvaluationError(f"{path}: not a .npy descriptor array ({error})") from None
 
 
-def _poses(sequence: Sequence) -> np.ndarray:
+def sequence_poses(sequence: Sequence) -> np.ndarray:
     if sequence.poses is None:
         raise EvaluationError(f"{sequence.path}: the sequence has no poses; ground truth needs one pose per frame")
     return sequence.poses

@@ -42,7 +42,7 @@ def test_a_drive_without_enough_revisits_is_refused_with_the_counts(tmp_path):
 
 def test_poses_that_drift_where_the_drive_revisits_are_refused(tmp_path):
     sequence = open_sequence(HKU)
-    kept = pose_drift(sequence, AdaptConfig(), 21.0, 30.0)  # loop-closed SLAM poses
+    kept = pose_drift(cut_drive(sequence, AdaptConfig()), AdaptConfig(), 21.0)  # loop-closed SLAM poses
     assert kept["registered"] >= 5 and kept["median_m"] < 1.0
     drifting = sequence.poses.copy()
     drifting[:, 0, 3] += 0.04 * (sequence.times - sequence.times[0])  # 4 cm a second, as odometry may drift

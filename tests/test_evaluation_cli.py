@@ -110,14 +110,17 @@ def test_evaluate_with_defaults_scores_what_a_database_built_with_defaults_answe
     from lidarplace.localisation.locate import Localiser, database_encoder
     from lidarplace.scans.sequence import open_sequence
 
-    done = run("evaluate", "--db-sequence", sessions / "morning", "--query-sequence", sessions / "evening",
+    # 2.6 m off the morning's circle, between its frames: there bspr's cosine and its match-map re-ranking pick
+    # other top-1 places for 28 of the 48 queries, so a cosine evaluation would not agree with the database
+    write_session(tmp_path / "dusk", make_world(), 0.13)
+    done = run("evaluate", "--db-sequence", sessions / "morning", "--query-sequence", tmp_path / "dusk",
                "--protocol", "pnv", "--set", "num_recall=1", "--out", tmp_path / "eval")
     assert done.exit_code == 0, done.output
     built = run("build", "--sequence", sessions / "morning", "--db", tmp_path / "db")
     assert built.exit_code == 0, built.output
     with open(tmp_path / "eval" / "queries.csv") as stream:
         scored = {int(row["query_id"]): int(row["top1_id"]) for row in csv.DictReader(stream)}
-    query = open_sequence(sessions / "evening")
+    query = open_sequence(tmp_path / "dusk")
     with PlaceDatabase.open(tmp_path / "db") as database:
         assert database.reranks and database.manifest["encoder"]["name"] == "bspr"
         localiser = Localiser(database, database_encoder(database))

@@ -28,7 +28,7 @@ from pydantic import Field
 
 from lidarplace.config import Config
 from lidarplace.evaluation.encoding import encoder_search
-from lidarplace.evaluation.groundtruth import within_sequence_truth
+from lidarplace.evaluation.groundtruth import GroundTruth, within_sequence_truth
 from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.scoring import evaluate_within_sequence
 from lidarplace.index.database import RERANK_CANDIDATES
@@ -87,6 +87,7 @@ class Drive:
     sequence: Sequence
     cut_s: float
     exclusion_s: float  # seconds by which a revisit's place is older
+    truth: GroundTruth  # revisits at that exclusion
     train_revisits: int
     check_revisits: int
 
@@ -110,7 +111,7 @@ def cut_drive(sequence: Sequence, config: AdaptConfig) -> Drive:
         count = counts[exclusion] = len(revisit_times)
         check = max(config.min_check_revisits, math.ceil(config.check_share * count))
         if count - check >= config.min_train_revisits:
-            return Drive(sequence, float(revisit_times[count - check]), exclusion, count - check, check)
+            return Drive(sequence, float(revisit_times[count - check]), exclusion, truth, count - check, check)
     found = ", ".join(f"{count} at {exclusion:g} s" for exclusion, count in counts.items())
     needed = config.min_check_revisits + config.min_train_revisits
     raise AdaptError(f"{sequence.path}: too few revisit queries (frames within 3 m of one older by the time "
@@ -127,10 +128,10 @@ def scene_radii(positions: np.ndarray) -> dict:
             "coarse_weight": 1.0 if extent > 100.0 else 0.0, "extent_m": extent}
 
 
-def pose_drift(sequence: Sequence, config: AdaptConfig, extent_m: float, exclusion_s: float) -> dict:
+def pose_drift(drive: Drive, config: AdaptConfig, extent_m: float) -> dict:
     """Registration of revisit pairs (each query and its nearest older positive) against what the poses say:
     the median metres between the two relative positions, over the pairs that register well."""
-    truth = within_sequence_truth(sequence.poses, sequence.times, check_protocol(0.0, exclusion_s))
+    sequence, truth = drive.sequence, drive.truth
     queries = np.flatnonzero(truth.is_query & truth.has_positive)
     chosen = queries[np.linspace(0, len(queries) - 1, min(config.drift_pairs, len(queries))).astype(int)]
     registration = RegistrationConfig(voxel_sizes=(0.4, 0.2, 0.1)) if extent_m < 50 else RegistrationConfig()
@@ -215,7 +216,7 @@ def adapt(sequences: list[Path], out: Path, config: AdaptConfig = AdaptConfig(),
     drives = [cut_drive(sequence, config) for sequence in drives_seen]
     radii = scene_radii(np.concatenate([d.sequence.poses[:, :3, 3] for d in drives]))
     say(0.02, "checking the poses against the scans at revisits")
-    drift = {str(d.sequence.path): pose_drift(d.sequence, config, radii["extent_m"], d.exclusion_s) for d in drives}
+    drift = {str(d.sequence.path): pose_drift(d, config, radii["extent_m"]) for d in drives}
     for path, found in drift.items():
         if found["median_m"] is not None and found["median_m"] > config.max_drift_m:
             raise AdaptError(f"{path}: where the drive revisits a place, registration moves the scans a median "

@@ -25,7 +25,7 @@ from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.sequence import open_sequence
 from lidarplace.service.encoders import database_encoder, new_encoder, remember
 from lidarplace.service.errors import Conflict, Unprocessable
-from lidarplace.service.jobs.paths import confined
+from lidarplace.service.jobs.paths import artifact_names, confined
 from lidarplace.service.schemas import AdaptParams, BuildParams, CalibrateParams, EvaluateParams, TrainParams
 from lidarplace.service.settings import Settings
 
@@ -101,7 +101,7 @@ def run_evaluate(params: EvaluateParams, context: Context) -> dict:
                       encoded=lambda done, total: context.progress(0.95 * done / total,
                                                                    f"encoded {done} of {total} frames"))
     return {"protocol": protocol.name, "summary": summary_lines(result), **headline(result),
-            "artifacts": sorted(path.name for path in context.artifacts.iterdir())}
+            "artifacts": artifact_names(context.artifacts)}
 
 
 def evaluate_sequences(params: EvaluateParams) -> list[str]:
@@ -175,7 +175,7 @@ def run_adapt(params: AdaptParams, context: Context) -> dict:
     result = {**summary, "build_job": {"encoder": "bspr", "options": options, "rerank": summary["ranking"] != "cosine"},
               "sensor": report["sensor"], "steps_per_epoch": report["steps_per_epoch"], "drives": report["drives"],
               "epochs": report["epochs"],
-              "artifacts": sorted(path.name for path in context.artifacts.iterdir() if path.name != "worker.log")}
+              "artifacts": artifact_names(context.artifacts)}
     return json.loads(json.dumps(result, default=str))
 
 

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 
 from lidarplace.service.errors import Conflict, NotFound, Unprocessable
 from lidarplace.service.jobs.kinds import KINDS
-from lidarplace.service.jobs.paths import confined
+from lidarplace.service.jobs.paths import WORKER_LOG, confined
 from lidarplace.service.jobs.store import FINAL, JOBS_DB, JobStore
 from lidarplace.service.settings import Settings
 from lidarplace.service.threads import child_environment
@@ -101,7 +101,7 @@ class JobManager:
     def _log(self, job_id: str) -> Path:
         folder = self.settings.jobs_dir / job_id
         folder.mkdir(parents=True, exist_ok=True)
-        return folder / "worker.log"
+        return folder / WORKER_LOG
 
     @staticmethod
     def _writes(job: dict) -> str | None:

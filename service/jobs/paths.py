@@ -1,4 +1,5 @@
-"""Sequence paths of jobs, confined to the configured roots: no `..`, no symlink that leads out."""
+"""Paths of jobs: sequences confined to the configured roots (no `..`, no symlink that leads out), and the
+artifacts a job's folder holds."""
 
 from __future__ import annotations
 
@@ -22,3 +23,14 @@ def confined(raw: str, roots: list[Path], what: str = "sequence") -> Path:
         raise Forbidden(f"{what} {raw!r} resolves to {resolved}, outside the job roots "
                         f"{', '.join(map(str, roots))} (setting LIDARPLACE_JOB_ROOTS)")
     return resolved
+
+
+WORKER_LOG = "worker.log"  # the job worker's own output, beside the artifacts but not one of them
+
+
+def artifact_names(folder: Path) -> list[str]:
+    """The files of a job's folder that are its artifacts, relative to it, sorted."""
+    if not folder.is_dir():
+        return []
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
+                  if p.is_file() and not p.is_symlink() and p.name != WORKER_LOG)

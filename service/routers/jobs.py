@@ -9,10 +9,10 @@ from fastapi.responses import FileResponse
 from lidarplace.service.auth import require_read, require_write
 from lidarplace.service.errors import NotFound
 from lidarplace.service.jobs.manager import JobManager
+from lidarplace.service.jobs.paths import artifact_names
 from lidarplace.service.schemas import Job, JobCreate
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
-HIDDEN = {"worker.log"}
 
 
 def manager_of(request: Request) -> JobManager:
@@ -20,11 +20,7 @@ def manager_of(request: Request) -> JobManager:
 
 
 def _artifacts(request: Request, job_id: str) -> list[str]:
-    folder = manager_of(request).settings.jobs_dir / job_id
-    if not folder.is_dir():
-        return []
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
-                  if p.is_file() and not p.is_symlink() and p.name not in HIDDEN)
+    return artifact_names(manager_of(request).settings.jobs_dir / job_id)
 
 
 def _job(request: Request, record: dict) -> Job:
