@@ -8,7 +8,9 @@ the one path of a query, from HTTP, the command line and the benchmarks; it vali
 Where no retrieved place verifies and there is a map-free pose, the places within `apr_search_radius` of it are
 searched and the best of them registered from it; a query that nothing verifies gets the map-free pose itself,
 and without a pose model no pose. `Located.pose_source` says where the pose came from: "verified" (registration
-against a retrieved place), "verified_near_apr" (against a place found near the map-free pose), "apr" or "none".
+against a retrieved place), "verified_near_apr" (against a place found near the map-free pose), "apr" or "none";
+`Located.confidence`, the probability that the pose is within 2 m and 5 deg of the truth: the verified
+candidate's (`Calibration.probability`) or the map-free model's, a probability where `Located.calibrated`.
 
 Once a registration verifies the pose, the answer's places are the `top_n` nearest that pose (`Located.ranked_by`
 "pose", else "descriptor") among the retrieved ones and the best-ranked `pose_neighbours` within
@@ -77,7 +79,7 @@ class Located:
     verification: Verification
     pose: np.ndarray | None  # world_T_query: from the best verified candidate, else the map-free pose
     pose_source: str  # "verified", "verified_near_apr", "apr" or "none"
-    confidence: float
+    confidence: float  # of `pose`: P(within 2 m and 5 deg) where `calibrated`
     apr_pose: np.ndarray | None = None
     apr_confidence: float | None = None
     apr_calibrated: bool = False
@@ -85,6 +87,12 @@ class Located:
     timings_ms: dict = field(default_factory=dict)  # encode, search, apr, verify
     apr_scans: int = 0  # scans the map-free pose came from: 1, or a window's
     retrieved: list[Match] = field(default_factory=list)  # the places as the descriptor ranked them
+
+    @property
+    def calibrated(self) -> bool:
+        """Whether `confidence` is a calibrated probability: a verified pose's always (the database's calibration,
+        else the default model), a map-free pose's where its model was calibrated."""
+        return self.pose_source.startswith("verified") or (self.pose_source == "apr" and self.apr_calibrated)
 
     @property
     def ranked_by(self) -> str:
@@ -238,7 +246,7 @@ class Localiser:
                     best, source = seeded.best, "verified_near_apr"
         retrieved = matches
         if best is not None and best.world_T_query is not None:
-            pose, confidence = best.world_T_query, best.confidence
+            pose, confidence = best.world_T_query, best.probability
             with watch.step("search"):
                 nearby = self._places_near(description, pose, self.config.pose_neighbourhood,
                                            self.config.pose_neighbours, where)

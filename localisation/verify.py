@@ -51,6 +51,10 @@ UNCALIBRATED_FITNESS, UNCALIBRATED_PEAK = 0.6, 0.5
 PEAK_SHIFT = 2.0  # metres
 PEAK_POINTS = 4000  # query points the moved alignments are scored on (a sample: the full cloud is slower)
 PEAK_MIN_FITNESS = 0.2  # the peak is a ratio: on a few inliers it means nothing
+# P(a registration's world pose is within 2 m and 5 deg of the truth) without a database calibration: a logistic
+# model of confidence_features, (intercept, fitness, peak, inlier RMSE / fitness distance), fitted and checked by
+# benchmarks/registration_confidence.py on simulated worlds of four sensors (docs/pose.md)
+DEFAULT_CONFIDENCE = (-8.0, 4.0, 10.0, -2.0)
 # "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
 VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
 METHODS = tuple(VOXEL_SIZES)
@@ -269,6 +273,22 @@ def register(query: np.ndarray, place: np.ndarray, initial_yaw: float | None = N
     return QueryRegistration(query, config).onto(place, initial_yaw)
 
 
+def confidence_features(registration: Registration, config: RegistrationConfig = RegistrationConfig()
+                        ) -> tuple[float, float, float]:
+    """What DEFAULT_CONFIDENCE weighs: fitness, peak and inlier RMSE / fitness distance, none of them the encoder's."""
+    return registration.fitness, registration.peak, registration.inlier_rmse / config.fitness_distance
+
+
+def _logistic(score: float) -> float:
+    return float(1.0 / (1.0 + np.exp(-score)))
+
+
+def default_probability(features) -> float:
+    """P(within 2 m and 5 deg) of a registration's pose from its `confidence_features`, by DEFAULT_CONFIDENCE."""
+    intercept, *weights = DEFAULT_CONFIDENCE
+    return _logistic(intercept + float(np.dot(weights, features)))
+
+
 def uncalibrated_confidence(fitness: float, peak: float) -> float:
     """The fitness, or the peak scaled to the fitness's threshold where it is larger (module notes)."""
     if fitness < PEAK_MIN_FITNESS:
@@ -290,11 +310,21 @@ class Calibration:
 
     def confidence(self, registration: Registration, descriptor_distance: float,
                    config: RegistrationConfig = RegistrationConfig()) -> float:
+        """The score a candidate is verified by (>= confidence_threshold): the calibrated probability, or without
+        a calibration `uncalibrated_confidence`."""
         if not self.calibrated:
             return uncalibrated_confidence(registration.fitness, registration.peak)
         features = np.array([registration.fitness, registration.inlier_rmse / config.fitness_distance,
                              descriptor_distance])
-        return float(1.0 / (1.0 + np.exp(-(features @ np.asarray(self.coefficients) + self.intercept))))
+        return _logistic(features @ np.asarray(self.coefficients) + self.intercept)
+
+    def probability(self, registration: Registration, descriptor_distance: float,
+                    config: RegistrationConfig = RegistrationConfig()) -> float:
+        """P(the registration's pose is within 2 m and 5 deg of the truth): the database's calibrated model where
+        it has one, else DEFAULT_CONFIDENCE."""
+        if self.calibrated:
+            return self.confidence(registration, descriptor_distance, config)
+        return default_probability(confidence_features(registration, config))
 
     def save(self, database_path: str | Path) -> Path:
         path = Path(database_path) / CALIBRATION_FILE
@@ -319,8 +349,9 @@ class Calibration:
 class Candidate:
     match: Match
     registration: Registration
-    confidence: float
+    confidence: float  # the score it was verified by (Calibration.confidence)
     verified: bool
+    probability: float  # P(world_T_query within 2 m and 5 deg), Calibration.probability
 
     @property
     def world_T_query(self) -> np.ndarray | None:
@@ -357,7 +388,8 @@ def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibrati
         yaw = match.yaw if match.yaw is not None else (prior_yaws[i] if prior_yaws is not None else None)
         registration = query.onto(scans.load(match.place), yaw)
         confidence = calibration.confidence(registration, match.distance, config)
-        candidates.append(Candidate(match, registration, confidence, confidence >= calibration.confidence_threshold))
+        candidates.append(Candidate(match, registration, confidence, confidence >= calibration.confidence_threshold,
+                                    calibration.probability(registration, match.distance, config)))
         if until_verified and candidates[-1].verified:
             break
     return Verification(candidates, calibration.calibrated)
