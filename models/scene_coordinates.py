@@ -322,13 +322,25 @@ SCORED = 1024  # correspondences, drawn like the hypotheses' pairs, that score e
 
 def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: np.random.Generator,
                weights: np.ndarray | None = None) -> tuple[np.ndarray, int]:
-    """world_T_sensor from (N, 3) sensor-frame points and their predicted world points: the (x, y, yaw) of two
-    correspondences, drawn `hypotheses` times (in proportion to `weights`, where given), is scored by how many of
-    `SCORED` correspondences it brings within `inlier_m` in the plane; all correspondences within `inlier_m` of
-    the best one are fitted rigidly in 3-D, twice. Returns the pose and its inlier count."""
+    """world_T_sensor from (N, 3) sensor-frame points and their predicted world points, and its inlier count: the
+    first of `solve_poses`."""
+    return solve_poses(source, target, config, rng, weights)[0]
+
+
+DISTINCT_M, DISTINCT_YAW = 4.0, np.radians(30.0)  # hypotheses closer than both to a kept pose are the same answer
+
+
+def solve_poses(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: np.random.Generator,
+                weights: np.ndarray | None = None, keep: int = 1) -> list[tuple[np.ndarray, int]]:
+    """Up to `keep` distinct world_T_sensor hypotheses (best first) from (N, 3) sensor-frame points and their
+    predicted world points, each with its inlier count: the (x, y, yaw) of two correspondences, drawn `hypotheses`
+    times (in proportion to `weights`, where given), is scored by how many of `SCORED` correspondences it brings
+    within `inlier_m` in the plane; all correspondences within `inlier_m` of the best one are fitted rigidly in
+    3-D, twice. The next answer is the best-scored hypothesis at least DISTINCT_M or DISTINCT_YAW from every one
+    kept (e.g. the pose turned by 180 degrees on a road that looks alike both ways)."""
     count = len(source)
     if count < 3:
-        return np.eye(4), 0
+        return [(np.eye(4), 0)]
     # a probability that underflowed to 0 would leave too few correspondences to draw the referees from
     chance = None if weights is None else (weights + 1e-9) / (weights + 1e-9).sum()
     pairs = rng.choice(count, size=(config.hypotheses, 2), p=chance)
@@ -346,13 +358,26 @@ def solve_pose(source: np.ndarray, target: np.ndarray, config: ScrConfig, rng: n
                 + (sin[hypotheses] * x + cos[hypotheses] * y + shift[hypotheses, 1:] - target[None, points, 1]) ** 2)
 
     scored = rng.choice(count, size=min(count, SCORED), replace=False, p=chance)
-    best = (squared_misses(slice(None), scored) < config.inlier_m ** 2).sum(axis=1).argmax()
-    chosen = squared_misses([best], slice(None))[0] < config.inlier_m ** 2
+    scores = (squared_misses(slice(None), scored) < config.inlier_m ** 2).sum(axis=1)
+    open_ = np.ones(len(scores), bool)
+    found = []
+    while len(found) < keep and open_.any():
+        best = int(np.flatnonzero(open_)[scores[open_].argmax()])
+        found.append(_refined(source, target, squared_misses([best], slice(None))[0] < config.inlier_m ** 2,
+                              config.inlier_m))
+        pose = found[-1][0]
+        turn = np.abs((yaw - np.arctan2(pose[1, 0], pose[0, 0]) + np.pi) % (2 * np.pi) - np.pi)
+        open_ &= (np.linalg.norm(shift - pose[:2, 3], axis=1) >= DISTINCT_M) | (turn >= DISTINCT_YAW)
+    return found
+
+
+def _refined(source: np.ndarray, target: np.ndarray, chosen: np.ndarray, inlier_m: float) -> tuple[np.ndarray, int]:
+    """The rigid fit of the `chosen` correspondences, refitted twice on those within `inlier_m` of it."""
     if chosen.sum() < 3:
         return np.eye(4), int(chosen.sum())
     pose = rigid_fit(source[chosen], target[chosen])
     for _ in range(2):
-        refitted = np.linalg.norm(source @ pose[:3, :3].T + pose[:3, 3] - target, axis=1) < config.inlier_m
+        refitted = np.linalg.norm(source @ pose[:3, :3].T + pose[:3, 3] - target, axis=1) < inlier_m
         if refitted.sum() < 3:
             break
         chosen, pose = refitted, rigid_fit(source[refitted], target[refitted])
@@ -516,6 +541,21 @@ class SceneCoordinateRegressor:
     def predict(self, points: np.ndarray, place: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         poses, confidence = self.predict_batch([points], None if place is None else np.asarray(place)[None])
         return poses[0], float(confidence[0])
+
+    def predict_hypotheses(self, points: np.ndarray, place: np.ndarray | None = None, keep: int = 3
+                           ) -> list[tuple[np.ndarray, float]]:
+        """Up to `keep` distinct poses of one scan with their confidences, best first (`solve_poses`); the first
+        is `predict`'s."""
+        (image, centroids, counts), = self._prepared([points])
+        if place is None:
+            places = place_descriptors([np.asarray(points)], self.config)
+            place = None if places is None else places[0]
+        source, world, probability, cells = self.scan_correspondences(image, place, centroids, counts)
+        found = solve_poses(source, world, self.config, np.random.default_rng(0), probability, keep)
+        prediction = SceneCoordinatePrediction(np.stack([pose for pose, _ in found]),
+                                               np.asarray([inliers for _, inliers in found]),
+                                               np.full(len(found), cells))
+        return list(zip(prediction.poses, self.pose_confidence(prediction).tolist(), strict=True))
 
     def predict_window(self, clouds: list[np.ndarray], newest_T_scans: np.ndarray, place: np.ndarray | None = None
                        ) -> tuple[np.ndarray, float]:

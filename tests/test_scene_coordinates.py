@@ -18,6 +18,7 @@ from lidarplace.models.scene_coordinates import (
     grid_input,
     key_point_contrastive_loss,
     solve_pose,
+    solve_poses,
     window_frames,
 )
 from lidarplace.scans.poses import travelled
@@ -106,6 +107,19 @@ def test_pose_is_solved_from_correspondences_with_outliers():
     pose, _ = solve_pose(source[:300], target[:300], TINY, rng, weights[:300])
     assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.3
 
+
+
+def test_a_second_hypothesis_is_the_other_pose_the_correspondences_support():
+    rng = np.random.default_rng(1)
+    source = rng.uniform(-40, 40, (600, 3))
+    right, twin = _pose(50.0, 10.0, 0.3), _pose(47.0, 12.0, 0.3 + np.pi)  # the other lane, turned around
+    target = transform_points(source, right)[:, :3]
+    other = rng.random(600) < 0.4
+    target[other] = transform_points(source[other], twin)[:, :3]
+    (first, first_inliers), (second, second_inliers) = solve_poses(source, target, TINY, rng, keep=2)
+    assert np.linalg.norm(first[:3, 3] - right[:3, 3]) < 0.1 and first_inliers > second_inliers
+    assert np.linalg.norm(second[:3, 3] - twin[:3, 3]) < 0.1 and abs(second_inliers - other.sum()) < 20
+    assert len(solve_poses(source[~other], target[~other], TINY, rng, keep=3)) <= 3
 
 def test_moved_views_keep_their_points_where_they_are_in_the_world(tmp_path):
     _, poses = _map(tmp_path / "map", 2)
