@@ -37,7 +37,9 @@ class CalibrationError(ValueError):
 class Tolerance:
     """When a pose counts as right."""
 
-    max_position_error: float = 1.0  # metres
+    # right within 2 m and 5 deg: the one definition of the product, which the map-free pose models' confidence
+    # and the default registration confidence (verify.DEFAULT_CONFIDENCE) also calibrate to
+    max_position_error: float = 2.0  # metres
     max_rotation_error: float = np.radians(5.0)
     positive_radius: float = 3.0  # metres (2-D), for retrieval
     negative_distance: float = 20.0  # metres (2-D), for the hard negatives

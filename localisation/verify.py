@@ -15,10 +15,13 @@ ScanContext's candidate_R_query = Rz(yaw).
 
 Confidence: a logistic model of (fitness, inlier RMSE / fitness distance, descriptor distance) fitted by
 `lidarplace.localisation.calibrate` on a sequence with ground truth; a candidate is verified when its confidence
-reaches the calibrated threshold. Without a calibration (say so: `calibrated` is False in every result) a
-candidate is verified when its fitness reaches UNCALIBRATED_FITNESS or, with a fitness of at least
-PEAK_MIN_FITNESS, its peak UNCALIBRATED_PEAK; the confidence is the larger of the fitness and the peak scaled
-to the same threshold. The peak is the share of the fitness lost when the aligned query (PEAK_POINTS of its
+reaches the calibrated threshold. Every candidate also carries a `probability` that its pose is within 2 m and
+5 deg of the truth: the calibrated confidence, or without a calibration DEFAULT_CONFIDENCE, a logistic model of
+fitness, peak and inlier RMSE (none of them the encoder's) fitted on simulated worlds of four sensors. Without a
+calibration (say so: `calibrated` is False in every result) a candidate is verified when its fitness reaches
+UNCALIBRATED_FITNESS or, with a fitness of at least PEAK_MIN_FITNESS, its peak UNCALIBRATED_PEAK, and its
+probability reaches DEFAULT_MIN_PROBABILITY; the confidence is the larger of the fitness and the peak scaled to
+the same threshold. The peak is the share of the fitness lost when the aligned query (PEAK_POINTS of its
 points, evenly strided) moves PEAK_SHIFT metres along the place's x or y (the mean of the four moves): a right
 alignment is a sharp peak, a wrong place where little but the ground agrees is flat. Fitness alone follows the
 sensor's density: a 16-beam sensor's right alignments score 0.25-0.9, a 64-beam sensor's wrong ones up to 0.58
@@ -54,7 +57,10 @@ PEAK_MIN_FITNESS = 0.2  # the peak is a ratio: on a few inliers it means nothing
 # P(a registration's world pose is within 2 m and 5 deg of the truth) without a database calibration: a logistic
 # model of confidence_features, (intercept, fitness, peak, inlier RMSE / fitness distance), fitted and checked by
 # benchmarks/registration_confidence.py on simulated worlds of four sensors (docs/pose.md)
-DEFAULT_CONFIDENCE = (-8.0, 4.0, 10.0, -2.0)
+DEFAULT_CONFIDENCE = (-9.682, 5.938, 20.462, 5.369)
+# without a calibration, a candidate that passes the fitness/peak rule is verified where DEFAULT_CONFIDENCE also
+# finds it more likely right than wrong (the same script measured it)
+DEFAULT_MIN_PROBABILITY = 0.5
 # "gicp" and "point-to-plane" are open3d's; each method's coarse-to-fine voxels (m) unless a config gives others
 VOXEL_SIZES = {"small-gicp": (2.0, 1.0), "gicp": (1.0, 0.5, 0.25), "point-to-plane": (1.0, 0.5, 0.25)}
 METHODS = tuple(VOXEL_SIZES)
@@ -318,6 +324,11 @@ class Calibration:
                              descriptor_distance])
         return _logistic(features @ np.asarray(self.coefficients) + self.intercept)
 
+    def verifies(self, confidence: float, probability: float) -> bool:
+        """Whether a candidate of this `confidence` and `probability` is verified: the confidence reaches the
+        threshold, and without a calibration the probability DEFAULT_MIN_PROBABILITY too."""
+        return confidence >= self.confidence_threshold and (self.calibrated or probability >= DEFAULT_MIN_PROBABILITY)
+
     def probability(self, registration: Registration, descriptor_distance: float,
                     config: RegistrationConfig = RegistrationConfig()) -> float:
         """P(the registration's pose is within 2 m and 5 deg of the truth): the database's calibrated model where
@@ -388,8 +399,9 @@ def verify(query: np.ndarray, matches: list[Match], scans: PlaceScans, calibrati
         yaw = match.yaw if match.yaw is not None else (prior_yaws[i] if prior_yaws is not None else None)
         registration = query.onto(scans.load(match.place), yaw)
         confidence = calibration.confidence(registration, match.distance, config)
-        candidates.append(Candidate(match, registration, confidence, confidence >= calibration.confidence_threshold,
-                                    calibration.probability(registration, match.distance, config)))
+        probability = calibration.probability(registration, match.distance, config)
+        candidates.append(Candidate(match, registration, confidence, calibration.verifies(confidence, probability),
+                                    probability))
         if until_verified and candidates[-1].verified:
             break
     return Verification(candidates, calibration.calibrated)

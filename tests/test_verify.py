@@ -12,6 +12,8 @@ from lidarplace.localisation.verify import (
     QueryRegistration,
     RegistrationConfig,
     VerificationError,
+    confidence_features,
+    default_probability,
     register,
     registration_quality,
     scancontext_yaw,
@@ -105,6 +107,22 @@ def test_uncalibrated_verification_takes_a_sharp_peak_or_a_high_fitness(kitti_pa
     assert uncalibrated.confidence(replace(right, fitness=0.3, peak=0.55), 0.1) == pytest.approx(0.66)
     assert uncalibrated.confidence(replace(right, fitness=0.5, peak=0.4), 0.1) == pytest.approx(0.5)
     assert uncalibrated.confidence(replace(right, fitness=0.15, peak=0.6), 0.1) == pytest.approx(0.15)
+
+
+def test_the_default_confidence_is_a_probability_high_for_a_right_alignment_low_for_a_wrong_one(kitti_pair,
+                                                                                                   real_data):
+    query, place = kitti_pair
+    other = downsample(read_scan(real_data / "kitti00" / "000094.bin").xyz)
+    right, wrong = register(query, place), register(query, other)
+    uncalibrated = Calibration()
+    assert uncalibrated.probability(right, 0.1) >= 0.9 and uncalibrated.probability(wrong, 0.1) < 0.1
+    assert uncalibrated.probability(right, 0.1) == default_probability(confidence_features(right))
+    grid = np.stack(np.meshgrid(np.linspace(0, 1, 6), np.linspace(-1, 1, 5), np.linspace(0, 2, 5)), -1)
+    probabilities = np.array([default_probability(features) for features in grid.reshape(-1, 3)])
+    assert np.all((probabilities >= 0) & (probabilities <= 1)) and probabilities.min() < 0.1 < 0.9 < \
+        probabilities.max()
+    calibrated = Calibration(calibrated=True, coefficients=(10.0, -5.0, -1.0), intercept=-5.0)
+    assert calibrated.probability(right, 0.1) == calibrated.confidence(right, 0.1)  # the database's model wins
 
 
 def test_known_transform_of_a_real_scan_is_recovered(kitti_pair):
@@ -226,8 +244,9 @@ def test_place_scans_command_keeps_copies_once(tmp_path, real_data):
     result = runner.invoke(app, arguments)
     assert result.exit_code == 0, result.output
     assert json.loads(result.output.splitlines()[-1])["written"] == 2
-    stored = np.load(tmp_path / "db" / "place_scans" / "pair" / "000001.npy")
-    assert stored.dtype == np.float32 and stored.shape[1] == 3 and 10_000 < len(stored) < len(scans[1])
+    with np.load(tmp_path / "db" / "place_scans" / "pair" / "000001.npz") as stored:
+        centimetres = stored["centimetres"]
+    assert centimetres.dtype == np.int16 and centimetres.shape[1] == 3 and 10_000 < len(centimetres) < len(scans[1])
     assert json.loads(runner.invoke(app, arguments).output.splitlines()[-1])["written"] == 0
     result = runner.invoke(app, [*arguments, "--voxel", "0"])
     assert result.exit_code == 2 and "--voxel must be positive" in result.output
