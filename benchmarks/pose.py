@@ -91,8 +91,8 @@ def main() -> None:
     with PlaceDatabase.open(db) as database:
         localiser = Localiser(database, database_encoder(database), pose_model, registration=registration)
         located = localiser.locate_sequence(query, top_n=5, verify_top=args.verify_top)
-    estimates, top1 = estimates_from_located(located)
-    result = evaluate_poses(query.poses, estimates, top1)
+    estimates, confidences, top1 = estimates_from_located(located)
+    result = evaluate_poses(query.poses, estimates, top1, confidences=confidences)
     map_positions = open_sequence(out / "sim" / "00").poses[:, :2, 3]
     report = out / ("report" if pose_model is None else "report-apr")
     write_pose_report(report, result, query.poses, estimates, map_positions)

@@ -128,7 +128,8 @@ def locate_command(
     times: Path = typer.Option(None, help="With --earlier: their times and then the query's, one per line (s, as a "
                                           "KITTI times.txt), checked to be increasing."),
 ) -> None:
-    """Print the service's answer as JSON: the top places, the verified and map-free poses, the timings."""
+    """Print the service's answer as JSON: the top places, the best pose (pose_estimates.best: verified, else
+    map-free, with its probability of being within 2 m and 5 deg), the verified and map-free poses, the timings."""
     from lidarplace.index.database import PlaceDatabase
     from lidarplace.localisation.locate import Localiser, database_encoder
     from lidarplace.scans.io import read_scan
@@ -311,15 +312,17 @@ def loops(
 def evaluate_pose(
     db: Path = typer.Option(..., help="Database folder (with place scans, for verified poses)."),
     sequence: Path = typer.Option(..., help="Query session with ground-truth poses (not one of the database's)."),
-    out: Path = typer.Option(..., help="Report folder: pose_report.json, pose_errors.png, trajectory.png."),
+    out: Path = typer.Option(..., help="Report folder: pose_report.json, pose_answers.csv (a row per query and "
+                                       "method), pose_errors.png, trajectory.png, reliability.png."),
     every: int = typer.Option(1, min=1, help="Use every K-th frame."),
     top: int = typer.Option(5, min=1, help="Places retrieved per query."),
     verify_top: int = typer.Option(None, min=0, help=VERIFY_TOP_HELP),
     pose_model: Path = typer.Option(None, help="Pose-model checkpoint folder (default: the database's, if any)."),
     encoder_option: list[str] = typer.Option([], help=ENCODER_OPTION_HELP),
 ) -> None:
-    """Protocol `pose`: position and orientation errors of the verified and APR poses over a query session."""
-    from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, write_pose_report
+    """Protocol `pose`: errors, share right (2 m, 5 deg) and confidence reliability of the verified, APR and best
+    poses over a query session."""
+    from lidarplace.evaluation.pose import estimates_from_located, evaluate_poses, pose_summary, write_pose_report
     from lidarplace.index.database import PlaceDatabase
     from lidarplace.localisation.locate import Localiser, database_encoder
     from lidarplace.scans.sequence import open_sequence
@@ -335,14 +338,14 @@ def evaluate_pose(
             localiser = Localiser(database, database_encoder(database, encoder_options(encoder_option)),
                                   _pose_model_of(database, pose_model))
             located = localiser.locate_sequence(query, frames, advance, top_n=top, verify_top=verify_top)
-        estimates, top1 = estimates_from_located(located)
+        estimates, confidences, top1 = estimates_from_located(located)
         truth = query.poses[frames]
-        result = evaluate_poses(truth, estimates, top1)
-        paths = write_pose_report(out, result, truth, estimates)
-    summary = {name: {"coverage": method["coverage"], **method["top1_right"]}
-               for name, method in result["methods"].items()}
+        result = evaluate_poses(truth, estimates, top1, confidences=confidences)
+        paths = write_pose_report(out, result, truth, estimates, frames=frames)
+    summary = pose_summary(result)
     typer.echo(json.dumps({"queries": result["queries"], "top1_right": result["top1_right"],
-                           "where_top1_right": summary, "report": str(paths["pose_report.json"])}))
+                           "methods": summary["methods"], "report": str(paths["pose_report.json"]),
+                           "csv": str(paths["pose_answers.csv"])}))
 
 
 def register(app: typer.Typer) -> None:

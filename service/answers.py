@@ -9,7 +9,7 @@ import numpy as np
 
 from lidarplace.localisation.locate import Located
 from lidarplace.localisation.verify import Candidate
-from lidarplace.service.schemas import Match, PoseEstimate, PoseEstimates, QueryResult, Verification
+from lidarplace.service.schemas import BestPose, Match, PoseEstimate, PoseEstimates, QueryResult, Verification
 
 
 def pose_list(pose: np.ndarray | None) -> list[list[float]] | None:
@@ -30,8 +30,22 @@ def query_result(database: str, points: np.ndarray, located: Located, timings_ms
     ]
     drawn = points[::max(1, -(-len(points) // preview)), :2].round(2).tolist() if preview else None
     return QueryResult(database=database, points=len(points), matches=matches, ranked_by=located.ranked_by,
-                       pose_estimates=PoseEstimates(verified=_verified(located), apr=_apr(located)),
+                       pose_estimates=PoseEstimates(best=_best(located), verified=_verified(located),
+                                                    apr=_apr(located)),
                        timings_ms=timings_ms, preview=drawn)
+
+
+def _best(located: Located) -> BestPose | None:
+    if located.pose is None:
+        return None
+    if located.pose_source == "apr":
+        method, reference = _apr(located).method, None
+    else:
+        method = "registration, " + ("the database's calibration" if located.verification.calibrated
+                                     else "the default confidence model")
+        reference = located.verification.best.match.id
+    return BestPose(pose=pose_list(located.pose), source=located.pose_source, confidence=located.confidence,
+                    calibrated=located.calibrated, method=method, reference_id=reference)
 
 
 def _verified(located: Located) -> PoseEstimate | None:

@@ -100,7 +100,25 @@ class PoseEstimate(BaseModel):
     reference_id: int | None = None
 
 
+class BestPose(BaseModel):
+    """The one pose the service stands behind: the verified one where a registration verifies, else the map-free
+    one."""
+
+    pose: Pose = Field(description="The query's estimated world_T_sensor.")
+    source: Literal["verified", "verified_near_apr", "apr"] = Field(
+        description="verified: registration against a retrieved place; verified_near_apr: against a place near "
+        "the map-free pose; apr: the map-free pose model's.")
+    confidence: float = Field(description="Where calibrated, the probability that the pose is within 2 m and 5 deg "
+                              "of the truth, whichever its source; else the pose model's own score.")
+    calibrated: bool = Field(description="Whether confidence is such a probability: a verified pose's always (the "
+                             "database's calibration, else the default model), a map-free pose's where its model "
+                             "was calibrated on a validation session.")
+    method: str = Field(description="What gave the pose and its confidence.")
+    reference_id: int | None = Field(None, description="The place a verified pose was registered against.")
+
+
 class PoseEstimates(BaseModel):
+    best: BestPose | None = Field(None, description="The pose to use; none: nothing verified and no pose model.")
     apr: PoseEstimate | None = Field(None, description="Absolute pose regression, where the database has one.")
     verified: PoseEstimate | None = Field(None, description="The best verified registration against the top places.")
 

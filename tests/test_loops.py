@@ -125,6 +125,9 @@ def test_locate_prints_places_a_verified_pose_and_the_apr_pose(world, tmp_path):
     assert verified["confidence"] == pytest.approx(max(confidences), abs=1e-4)
     assert np.array(apr["pose"]).shape == (4, 4) and 0 <= apr["confidence"] <= 1
     assert apr["method"] == "scene-coordinates, calibrated"  # one scan: no window in the method
+    best = answer["pose_estimates"]["best"]  # verified beats map-free; the database's calibration gives it
+    assert best["source"] == "verified" and best["pose"] == verified["pose"] and best["calibrated"]
+    assert best["confidence"] == verified["confidence"] and best["method"] == "registration, the database's calibration"
     assert json.loads((tmp_path / "apr" / "scr.json").read_text())["config"]["sensor"] == "hdl32"  # world.json
 
     write_kitti_poses(tmp_path / "odometry.txt", query.poses[[0, 2, 4]])
@@ -233,10 +236,17 @@ def test_evaluate_pose_reports_verified_errors(world, tmp_path):
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output.strip().splitlines()[-1])
     assert summary["queries"] == 10 and summary["top1_right"] > 0
-    verified = summary["where_top1_right"]["verified"]
+    verified = summary["methods"]["verified"]["top1_right"]
     assert verified["position_median_m"] < 0.3 and verified["orientation_median_deg"] < 1.0
+    best = summary["methods"]["best"]
+    assert best["right"] >= summary["methods"]["verified"]["right"] > 0 and best["all"]["position_p90_m"] is not None
+    assert sum(row["count"] for row in best["reliability"]) == best["all"]["count"]
     report = json.loads((tmp_path / "report" / "pose_report.json").read_text())
-    assert report["methods"]["verified"]["coverage"] > 0
+    assert report["methods"]["verified"]["coverage"] > 0 and report["methods"]["best"] == best
+    rows = (tmp_path / "report" / "pose_answers.csv").read_text().splitlines()
+    assert rows[0] == "frame,method,position_error_m,orientation_error_deg,confidence,right"
+    assert len(rows) == 1 + 10 * len(summary["methods"]) and rows[1].startswith("0,verified,")
+    assert rows[-1].startswith("36,best,")  # every 4th of 40 frames
     assert (tmp_path / "report" / "pose_errors.png").stat().st_size > 0
     assert (tmp_path / "report" / "trajectory.png").stat().st_size > 0
     result = runner.invoke(app, ["evaluate-pose", "--db", str(root / "db"), "--sequence", str(root / "sim" / "01"),

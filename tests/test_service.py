@@ -104,7 +104,7 @@ def test_query_returns_the_scan_itself_first_with_pose_and_timings(filled, real_
     assert result["matches"][1]["frame"] == 199  # the next frame, 1 m on
     assert set(result["timings_ms"]) == {"decode", "encode", "search", "verify", "total"}
     assert result["points"] > 100_000 or result["points"] == pytest.approx(len(body) / 16, rel=0.01)
-    assert result["pose_estimates"] == {"apr": None, "verified": None}
+    assert result["pose_estimates"] == {"best": None, "apr": None, "verified": None}  # no place scans, no pose model
     assert result["preview"] is None
 
 
@@ -473,8 +473,14 @@ def test_verified_pose_where_the_database_keeps_place_scans(service, real_data):
     assert 1.0 < np.hypot(world_T_query[0, 3] - 10, world_T_query[1, 3] - 20) < 4.0
     assert result["matches"][0]["verification"]["verified"] and result["timings_ms"]["verify"] > 0
     assert result["ranked_by"] == "pose"
+    best = result["pose_estimates"]["best"]  # the verified pose, with the default model's probability
+    assert best["source"] == "verified" and best["pose"] == verified["pose"] and best["calibrated"]
+    assert best["reference_id"] == verified["reference_id"] and best["method"] == \
+        "registration, the default confidence model"
+    assert 0.9 <= best["confidence"] <= 1 and verified["method"] == "registration, uncalibrated fitness and peak"
     skipped = service.post("/v1/databases/v/query", content=second.read_bytes(), params={"verify_top": 0}).json()
     assert skipped["pose_estimates"]["verified"] is None and skipped["timings_ms"]["verify"] == 0
+    assert skipped["pose_estimates"]["best"] is None  # nothing registered and no pose model
     assert skipped["ranked_by"] == "descriptor"
 
 
@@ -539,6 +545,9 @@ def test_apr_pose_where_the_database_carries_a_pose_model(filled, real_data, tmp
     assert_error(refused, 400, "malformed_scan", "pose model's sensor (hdl64)", "azimuth")
     assert np.allclose(np.asarray(apr["pose"])[:3, :3] @ np.asarray(apr["pose"])[:3, :3].T, np.eye(3), atol=1e-5)
     assert result["timings_ms"]["apr"] > 0 and result["pose_estimates"]["verified"] is None
+    best = result["pose_estimates"]["best"]  # nothing verified: the map-free pose, its score no probability
+    assert best == {"pose": apr["pose"], "source": "apr", "confidence": apr["confidence"], "calibrated": False,
+                    "method": apr["method"], "reference_id": None}
     assert POSE_MODEL_FOLDER == DATABASE_FOLDER
 
     # a window: the query scan with earlier scans of the drive and the odometry of all three (fewer points each,

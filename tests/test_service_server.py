@@ -50,6 +50,9 @@ def test_documented_examples_query_the_demo(tmp_path):
             apr = result["pose_estimates"]["apr"]  # the bundled demo pose model
             assert apr["method"] == "scene-coordinates, calibrated"
             assert np.linalg.norm(np.asarray(apr["pose"])[:3, 3] - truth[:, 3]) < 1.0
+            best = result["pose_estimates"]["best"]  # the verified pose, as README says
+            assert best["source"] == "verified" and best["pose"] == result["pose_estimates"]["verified"]["pose"]
+            assert best["calibrated"] and 0.9 <= best["confidence"] <= 1
 
         for python in documented("python"):
             printed = subprocess.run([sys.executable, "-c", python.replace("http://127.0.0.1:8000", server.url)],
