@@ -84,8 +84,11 @@ def test_a_chosen_scan_gets_five_ranked_places_and_poses_on_the_map(page):
     chooser.value.set_files(scan)
     expect(page.locator("#matches tbody tr")).to_have_count(5, timeout=60_000)
     expect(page.locator("#query-status")).to_contain_text("000005.bin")
-    expect(page.locator("#poses")).to_contain_text("verified (green)")
-    expect(page.locator("#poses")).to_contain_text("map-free (orange)")
+    expect(page.locator("#poses")).to_contain_text(re.compile(
+        r"^best pose, from registration against a retrieved place: verified \(green\) .*% likely within 2 m and 5 deg"))
+    expect(page.locator("#poses")).to_contain_text("also map-free (orange)")
+    best = page.evaluate("queryPoses()[0]")  # what the page drew as the best pose is the answer's
+    assert best["best"] and best["source"] == "verified" and 0 <= best["confidence"] <= 1
     expect(page.locator("#timings")).to_contain_text("encode")
     ranks = page.locator("#matches tbody tr td:first-child").all_inner_texts()
     assert ranks == ["1", "2", "3", "4", "5"]

@@ -127,13 +127,29 @@ function fitView(canvas, xs, ys, margin = 30) {
   return { scale, toPixel: (x, y) => [offsetX + (x - minX) * scale, canvas.height - offsetY - (y - minY) * scale] };
 }
 
+const POSE_NAMES = { verified: "verified (green)", apr: "map-free (orange)" };
+const SOURCES = { verified: "registration against a retrieved place",
+                  verified_near_apr: "registration against a place near the map-free pose", apr: "the map-free pose model" };
+
+function poseOf(estimate, kind) {
+  const pose = estimate.pose;
+  return { kind, x: pose[0][3], y: pose[1][3], yaw: Math.atan2(pose[1][0], pose[0][0]),
+           confidence: estimate.confidence, method: estimate.method };
+}
+
 function queryPoses() {
+  // the answer's best pose first (best: true), then the other estimate, e.g. the map-free pose beside a verified one
   const estimates = state.answer?.pose_estimates || {};
-  return ["verified", "apr"].filter((kind) => estimates[kind]).map((kind) => {
-    const pose = estimates[kind].pose;
-    return { kind, x: pose[0][3], y: pose[1][3], yaw: Math.atan2(pose[1][0], pose[0][0]),
-             confidence: estimates[kind].confidence, method: estimates[kind].method };
-  });
+  const poses = [];
+  if (estimates.best) {
+    const kind = estimates.best.source === "apr" ? "apr" : "verified";
+    poses.push({ ...poseOf(estimates.best, kind), best: true, source: estimates.best.source,
+                 calibrated: estimates.best.calibrated });
+  }
+  for (const kind of ["verified", "apr"]) {
+    if (estimates[kind] && !poses.some((pose) => pose.kind === kind)) poses.push(poseOf(estimates[kind], kind));
+  }
+  return poses;
 }
 
 function drawMap() {
@@ -167,17 +183,23 @@ function drawMap() {
     context.fillStyle = "#1a1a1a";
     context.fillText(String(match.rank), px + 10, py - 8);
   }
-  for (const pose of queryPoses()) {
+  for (const pose of queryPoses().reverse()) { // the best pose last, on top
     drawArrow(context, view, pose, pose.kind === "verified" ? "#2a7d2a" : "#b34a00");
   }
 }
 
 function drawArrow(context, view, pose, colour) {
+  // the best pose: a long arrow from a ringed dot; another estimate: a short thin one
   const [px, py] = view.toPixel(pose.x, pose.y);
-  const length = 22, yaw = -pose.yaw; // canvas y points down
+  const length = pose.best ? 30 : 18, yaw = -pose.yaw; // canvas y points down
   const [tipX, tipY] = [px + length * Math.cos(yaw), py + length * Math.sin(yaw)];
   context.strokeStyle = context.fillStyle = colour;
-  context.lineWidth = 3;
+  context.lineWidth = pose.best ? 4 : 2;
+  if (pose.best) {
+    context.beginPath();
+    context.arc(px, py, 6, 0, 2 * Math.PI);
+    context.stroke();
+  }
   context.beginPath();
   context.moveTo(px, py);
   context.lineTo(tipX, tipY);
@@ -254,10 +276,16 @@ function showAnswer(name) {
     }
   }
   say($("query-status"), `${name}: ${answer.points} points, ${answer.matches.length} places`);
-  const poses = queryPoses().map((pose) => `${pose.kind === "verified" ? "verified (green)" : "map-free (orange)"} ` +
-    `x ${pose.x.toFixed(2)} m, y ${pose.y.toFixed(2)} m, yaw ${(pose.yaw * 180 / Math.PI).toFixed(1)} deg, ` +
-    `confidence ${pose.confidence.toFixed(2)} (${pose.method})`);
-  say($("poses"), poses.length ? `pose: ${poses.join("; ")}` : "no pose: nothing verified and no pose model");
+  const poses = queryPoses().map((pose) => {
+    const where = `${POSE_NAMES[pose.kind]} x ${pose.x.toFixed(2)} m, y ${pose.y.toFixed(2)} m, ` +
+      `yaw ${(pose.yaw * 180 / Math.PI).toFixed(1)} deg, `;
+    if (!pose.best) return `also ${where}confidence ${pose.confidence.toFixed(2)} (${pose.method})`;
+    const confidence = pose.calibrated
+      ? `${(100 * pose.confidence).toFixed(0)}% likely within 2 m and 5 deg`
+      : `confidence ${pose.confidence.toFixed(2)}, not calibrated`;
+    return `best pose, from ${SOURCES[pose.source]}: ${where}${confidence} (${pose.method})`;
+  });
+  say($("poses"), poses.length ? poses.join("; ") : "no pose: nothing verified and no pose model");
   say($("timings"), "timings: " + Object.entries(answer.timings_ms).map(([k, v]) => `${k} ${v.toFixed(1)} ms`).join(", "));
 }
 
