@@ -10,8 +10,8 @@ from tqdm import tqdm
 
 from lidarplace.clients.errors import INPUT_ERRORS, UsageError
 from lidarplace.clients.options import echo_warning, encoder_for_sensor, encoder_options
-from lidarplace.index.build import build_database
 from lidarplace.index.errors import DatabaseError
+from lidarplace.localisation.place_scans import build_keeping_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, EncoderError
 
 BUILD_ERRORS = (DatabaseError, EncoderError, UsageError, *INPUT_ERRORS)
@@ -31,6 +31,9 @@ def build(
                                 "where it has one (bspr's match maps, ScanContext's column shifts); --no-rerank "
                                 "ranks by the descriptors' cosine alone (better for a bspr fine-tuned on a "
                                 "narrow-field drive: docs/encoders.md)."),
+    place_scans: bool = typer.Option(True, help="Keep a downsampled copy of each place's scan beside the database "
+                                     "(about 90 KB a KITTI HDL-64 scan: docs/database.md), so that a query registers "
+                                     "onto its places for a verified pose; --no-place-scans keeps none."),
     index: str = typer.Option("faiss", help="Where a new database keeps its vectors: faiss (in the database's "
                                             "folder, the default) or milvus (a collection at --milvus-uri)."),
     milvus_uri: str = typer.Option(None, help="With --index milvus: a Milvus server (http://HOST:19530) or a "
@@ -55,11 +58,11 @@ def build(
                 bar.total = total
                 bar.update(frames)
 
-            result = build_database(sequence, db, chosen, every=every, batch_size=batch_size, session=session,
-                                    progress=advance, rerank=rerank, ray=ray, workers=ray_workers,
-                                    milvus_uri=milvus_uri)
+            result, kept = build_keeping_scans(sequence, db, chosen, place_scans, every=every, batch_size=batch_size,
+                                               session=session, progress=advance, rerank=rerank, ray=ray,
+                                               workers=ray_workers, milvus_uri=milvus_uri)
     except BUILD_ERRORS as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from None
     typer.echo(json.dumps({"db": str(db), "encoder": chosen.name, "config_hash": chosen.config_hash,
-                           **vars(result)}))
+                           **vars(result), "place_scans_kept": kept}))

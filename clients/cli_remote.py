@@ -57,10 +57,12 @@ def _pairs(assignments: list[str]) -> dict:
 @db.command("create")
 def db_create(name: str, encoder: str = typer.Option(DEFAULT_ENCODER, help="Encoder of the new database."),
               option: list[str] = typer.Option([], help="Encoder option KEY=VALUE (repeatable)."),
+              place_scans: bool = typer.Option(True, help="Keep a copy of each place's scan added, for a verified "
+                                               "pose; --no-place-scans keeps none."),
               url: str = URL, api_key: str = KEY) -> None:
     """Create an empty database."""
     with _client(url, api_key) as client:
-        _print(client.create_database(name, encoder, _pairs(option)))
+        _print(client.create_database(name, encoder, _pairs(option), place_scans))
 
 
 @db.command("list")

@@ -108,9 +108,12 @@ class _Endpoints:
         return self._send(Call("GET", "/v1/encoders"))
 
     # ---- databases
-    def create_database(self, name: str, encoder: str = DEFAULT_ENCODER, options: dict | None = None) -> DatabaseInfo:
+    def create_database(self, name: str, encoder: str = DEFAULT_ENCODER, options: dict | None = None,
+                        place_scans: bool = True) -> DatabaseInfo:
+        """An empty database; it keeps a copy of each place's scan for registration unless `place_scans` is False."""
         return self._send(Call("POST", "/v1/databases", json={"name": name, "encoder": encoder,
-                                                               "options": options or {}}, parse=_model(DatabaseInfo)))
+                                                               "options": options or {}, "place_scans": place_scans},
+                               parse=_model(DatabaseInfo)))
 
     def list_databases(self) -> list[DatabaseInfo]:
         return self._send(Call("GET", "/v1/databases", parse=_model(list[DatabaseInfo])))

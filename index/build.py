@@ -2,7 +2,9 @@
 
 Places are keyed by (session, frame): a rerun skips the frames stored already, so a build killed half way
 continues where it stopped and never stores a frame twice. With `ray`, the batches are encoded by workers of a
-Ray cluster (`lidarplace.index.cluster`) and come back in order to this process, the one writer.
+Ray cluster (`lidarplace.index.cluster`) and come back in order to this process, the one writer. `keep_scan`
+gets each new frame's points before the batch that stores it is committed, so that what it keeps beside the
+database (`lidarplace.localisation.place_scans`) is there for every place stored.
 """
 
 from __future__ import annotations
@@ -12,11 +14,15 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from lidarplace.index.database import PlaceDatabase
 from lidarplace.index.errors import DatabaseError, RankingMismatchError
 from lidarplace.index.store import Place
 from lidarplace.models.encoder import Encoder
-from lidarplace.scans.sequence import open_sequence
+from lidarplace.scans.sequence import Sequence, open_sequence
+
+KeepScan = Callable[[str, int, np.ndarray], None]  # (session, frame, points)
 
 
 @dataclass(frozen=True)
@@ -40,12 +46,14 @@ def build_database(
     ray: str | None = None,
     workers: int | None = None,
     milvus_uri: str | None = None,
+    keep_scan: KeepScan | None = None,
 ) -> BuildResult:
     """Encode every `every`-th frame of the sequence into the database (created when missing, re-ranking its
     queries or not as `rerank` says; a database continued keeps its own choice and refuses the other).
     `progress(n, total)` is called once with the frames stored already, then after each committed batch.
     `ray`: the address of a Ray cluster ("local", "auto", "HOST:PORT") whose `workers` encode the batches.
-    `milvus_uri`: a new database keeps its vectors in a Milvus collection there (`lidarplace.index.milvus`)."""
+    `milvus_uri`: a new database keeps its vectors in a Milvus collection there (`lidarplace.index.milvus`).
+    `keep_scan(session, frame, points)`: called for each frame added, before its batch is committed."""
     if int(every) != every or every < 1:
         raise ValueError(f"every must be a positive integer, got {every}")
     if int(batch_size) != batch_size or batch_size < 1:
@@ -77,13 +85,14 @@ def build_database(
             progress(len(selected) - len(todo), len(selected))
         batches = [todo[start:start + batch_size] for start in range(0, len(todo), batch_size)]
         if ray is None:
-            described = (encoder.describe_batch([sequence.read(frame).points for frame in frames])
-                         for frames in batches)
+            described = (encoder.describe_batch(_read(sequence, session, frames, keep_scan)) for frames in batches)
         else:
             from lidarplace.index.cluster import RayEncoding
 
             described = stack.enter_context(RayEncoding(encoder, sequence.path, ray, workers)).describe(batches)
         for frames, descriptions in zip(batches, described, strict=True):
+            if ray is not None and keep_scan is not None:  # the workers read the scans to encode; read them here too
+                _read(sequence, session, frames, keep_scan)
             database.add([
                 Place(
                     session=session, frame=frame, vector=description.vector, payload=description.payload,
@@ -97,3 +106,12 @@ def build_database(
                 progress(len(frames), len(selected))
         return BuildResult(session=session, frames=len(selected), added=len(todo),
                            skipped=len(selected) - len(todo), places=len(database))
+
+
+def _read(sequence: Sequence, session: str, frames: list[int], keep_scan: KeepScan | None) -> list[np.ndarray]:
+    """The frames' points, each handed to `keep_scan` first where there is one."""
+    clouds = [sequence.read(frame).points for frame in frames]
+    if keep_scan is not None:
+        for frame, points in zip(frames, clouds, strict=True):
+            keep_scan(session, frame, points)
+    return clouds

@@ -15,6 +15,7 @@ from lidarplace.index import PlaceDatabase
 from lidarplace.index.database import SQLITE, read_manifest, sqlite_inode
 from lidarplace.localisation.locate import Localiser
 from lidarplace.localisation.place_scans import FOLDER as PLACE_SCANS_FOLDER
+from lidarplace.localisation.place_scans import PlaceScans
 from lidarplace.localisation.verify import CALIBRATION_FILE
 from lidarplace.models.encoder import Encoder
 from lidarplace.models.pose_common import PoseModelError
@@ -186,7 +187,9 @@ class Databases:
             self._localisers[name] = (made_of, localiser)
         return localiser
 
-    def create(self, name: str, encoder_name: str, options: dict, settings: Settings, index: str = "faiss") -> None:
+    def create(self, name: str, encoder_name: str, options: dict, settings: Settings, index: str = "faiss",
+               place_scans: bool = True) -> None:
+        """A new empty database; with `place_scans`, one that keeps a copy of each place added (places.py)."""
         path = self.path(name)
         if path.exists():
             raise Conflict(f"a database {name!r} exists already; delete it first or choose another name")
@@ -195,6 +198,8 @@ class Databases:
         PlaceDatabase.create(path, new_encoder(encoder_name, options, settings),
                              milvus_uri=settings.milvus_uri if index == "milvus" else None).close()
         remember(path, encoder_name, options, settings)
+        if place_scans:
+            PlaceScans(path).start()
 
     @contextmanager
     def writer(self, name: str) -> Iterator[PlaceDatabase]:

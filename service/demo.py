@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import logging
 
-from lidarplace.index.build import build_database
-from lidarplace.localisation.place_scans import keep_place_scans
+from lidarplace.localisation.place_scans import build_keeping_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, get_encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.models.pose_models import attach_to_database
@@ -33,6 +32,5 @@ def create_demo(settings: Settings) -> None:
     sequences = settings.sequences_dir / DEMO
     log.info("first start on %s: simulating the demo session and building database %r", settings.data, DEMO)
     simulate(WORLD, SEED, SESSIONS, FRAMES, SENSOR, sequences, progress=False)
-    build_database(sequences / "00", settings.databases_dir / DEMO, get_encoder(DEFAULT_ENCODER), session="00")
-    keep_place_scans(settings.databases_dir / DEMO, sequences / "00", session="00")  # for verified poses
+    build_keeping_scans(sequences / "00", settings.databases_dir / DEMO, get_encoder(DEFAULT_ENCODER), session="00")
     attach_to_database(POSE_MODEL, settings.databases_dir / DEMO)

@@ -19,6 +19,9 @@ class DatabaseCreate(BaseModel):
     options: dict[str, Any] = Field({}, description="The encoder's config fields.")
     index: Literal["faiss", "milvus"] = Field("faiss", description="Where the vectors live: the database's own FAISS "
                                               "index, or a collection at the service's milvus_uri.")
+    place_scans: bool = Field(True, description="Keep a downsampled copy of each place added (about 90 KB for a "
+                              "KITTI HDL-64 scan), so that queries are registered onto their places; false keeps "
+                              "none.")
 
 
 class EncoderIdentity(BaseModel):
@@ -152,9 +155,9 @@ class BuildParams(BaseModel):
     session: str | None = Field(None, min_length=1, max_length=256)
     rerank: bool = Field(True, description="A new database re-ranks queries by the encoder's exact distance; "
                                            "false: by cosine alone. A database continued must keep its own.")
-    place_scans: bool = Field(False, description="Also keep a downsampled copy of each place's scan (0.26-0.34 "
-                              "MB for a KITTI HDL-64 scan), so that queries are registered and their places "
-                              "ranked by the verified pose, as `lidarplace place-scans` does.")
+    place_scans: bool = Field(True, description="Keep a downsampled copy of each place's scan (about 90 KB for a "
+                              "KITTI HDL-64 scan), so that queries are registered and their places ranked by the "
+                              "verified pose; false keeps none.")
 
 
 class EvaluateParams(BaseModel):

@@ -72,9 +72,11 @@ def test_a_ray_build_stores_what_one_process_stores(cluster, sequence, tmp_path,
     frames = FRAMES // every
     reported = []
     alone = build_database(sequence, tmp_path / "alone", chosen, batch_size=4, every=every)
+    kept = []  # the scans kept beside the database, read by this process
     spread = build_database(sequence, tmp_path / "ray", chosen, batch_size=4, every=every, ray="auto",
-                            workers=2, progress=lambda done, total: reported.append((done, total)))
-    assert spread == alone and spread.added == frames
+                            workers=2, progress=lambda done, total: reported.append((done, total)),
+                            keep_scan=lambda session, frame, points: kept.append(frame))
+    assert spread == alone and spread.added == frames and kept == list(range(0, FRAMES, every))
     assert reported[0] == (0, frames) and sum(done for done, _ in reported) == frames  # progress as one process
     if encoder == "bspr":  # one torch thread a worker against the test's own: equal within float tolerance
         for mine, theirs in zip(places(tmp_path / "alone"), places(tmp_path / "ray"), strict=True):

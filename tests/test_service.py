@@ -43,8 +43,8 @@ def service(tmp_path):
 
 @pytest.fixture()
 def filled(service, real_data):
-    """Database `k` with the four KITTI 00 fixture scans, frames 94, 95, 198, 199."""
-    assert service.post("/v1/databases", json={"name": "k"}).status_code == 201
+    """Database `k` with the four KITTI 00 fixture scans, frames 94, 95, 198, 199, and no copies of them."""
+    assert service.post("/v1/databases", json={"name": "k", "place_scans": False}).status_code == 201
     for frame in (94, 95, 198, 199):
         pose = ",".join(str(v) for v in [1, 0, 0, frame, 0, 1, 0, 0, 0, 0, 1, 0])
         params = {"session": "00", "frame": frame, "timestamp": frame * 0.1, "pose": pose}
@@ -338,7 +338,7 @@ def test_a_build_job_without_rerank_makes_a_cosine_database_and_keeps_it(service
 
 def test_a_build_job_keeps_place_scans_and_its_queries_rank_by_the_verified_pose(service):
     street = write_street(service.data / "sequences/street", 4)
-    params = {"sequence": "street", "database": "p", "encoder": "scancontext", "place_scans": True}
+    params = {"sequence": "street", "database": "p", "encoder": "scancontext"}  # keeps place scans by default
     job = service.post("/v1/jobs", json={"kind": "build", "params": params}).json()
     done = wait_for(service, job["id"])
     assert done["state"] == "succeeded" and done["result"]["place_scans_kept"] == 4, done
@@ -455,8 +455,7 @@ def test_lidarplace_locate_prints_the_answer_the_service_sends(filled, real_data
 
 def test_verified_pose_where_the_database_keeps_place_scans(service, real_data):
     """KITTI 08 frames 720 and 1500: the same place ~149 degrees of yaw and ~2.3 m apart."""
-    service.post("/v1/databases", json={"name": "v"})
-    PlaceScans(service.data / "databases/v").save("08", 0, np.zeros((1, 3), np.float32))  # starts keeping scans
+    service.post("/v1/databases", json={"name": "v"})  # keeps place scans by default
     pair = real_data / "kitti08_pair"
     first, second = sorted(pair.glob("*.bin"))
     response = service.post("/v1/databases/v/places", params={"session": "08", "frame": 720,

@@ -114,5 +114,7 @@ def test_refused_requests_leave_nothing_behind(service):
     assert service.get("/v1/jobs").json() == []
     folder = service.data / "databases" / "k"
     expected = {"manifest.json", "service.json", "places.sqlite", "places.sqlite-wal", "places.sqlite-shm",
-                "writer.lock"}
+                "writer.lock", "place_scans"}
     assert {p.name for p in folder.iterdir() if not p.name.startswith("vectors-g")} <= expected
+    kept = folder / "place_scans"  # the copy of the one place stored, and nothing of the refused ones
+    assert sorted(str(p.relative_to(kept)) for p in kept.rglob("*")) == ["manifest.json", "s", "s/000000.npz"]

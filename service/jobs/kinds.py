@@ -16,10 +16,9 @@ from lidarplace.evaluation.protocols import get_protocol
 from lidarplace.evaluation.report import summary_lines
 from lidarplace.evaluation.run import evaluate, headline
 from lidarplace.evaluation.scoring import EvaluationError
-from lidarplace.index.build import build_database
 from lidarplace.index.database import read_manifest
 from lidarplace.index.errors import DatabaseNotFoundError
-from lidarplace.localisation.place_scans import keep_place_scans
+from lidarplace.localisation.place_scans import build_keeping_scans
 from lidarplace.models.encoder import DEFAULT_ENCODER, Encoder
 from lidarplace.models.learned import BUNDLED
 from lidarplace.scans.sequence import open_sequence
@@ -79,15 +78,12 @@ def run_build(params: BuildParams, context: Context) -> dict:
 
     path = context.settings.databases_dir / params.database
     created = not path.exists()
-    result = build_database(sequence, path, encoder, every=params.every, batch_size=params.batch_size,
-                            session=params.session, progress=progress, rerank=params.rerank,
-                            ray=context.settings.ray_address, workers=context.settings.ray_workers)
+    result, kept = build_keeping_scans(sequence, path, encoder, params.place_scans, every=params.every,
+                                       batch_size=params.batch_size, session=params.session, progress=progress,
+                                       rerank=params.rerank, ray=context.settings.ray_address,
+                                       workers=context.settings.ray_workers)
     if created:
         remember(path, encoder.name, params.options, context.settings)
-    kept = 0
-    if params.place_scans:
-        kept = keep_place_scans(path, sequence, params.session, progress=lambda done, total: context.progress(
-            done / max(total, 1), f"{done} of {total} place scans kept"))
     return {"database": params.database, **asdict(result), "place_scans_kept": kept}
 
 

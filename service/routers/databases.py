@@ -31,7 +31,7 @@ def list_encoders() -> list[str]:
 @router.post("/databases", status_code=201, dependencies=[Depends(require_write)])
 async def create_database(request: Request, body: DatabaseCreate) -> DatabaseInfo:
     await run_in_threadpool(databases_of(request).create, body.name, body.encoder, body.options,
-                            settings_of(request), body.index)
+                            settings_of(request), body.index, body.place_scans)
     return await run_in_threadpool(database_info, request, body.name)
 
 

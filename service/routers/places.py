@@ -84,9 +84,13 @@ def _store(request, name, batch, poses) -> PlacesAdded:
                     vector=description.vector, payload=description.payload, source=source)
               for (_, _, source, entry), pose, description in zip(batch, poses, descriptions, strict=True)]
     with watch.step("store"), databases.writer(name) as database:
-        ids = database.add(places)
         kept = PlaceScans(database.path)
-        if kept.voxel_size is not None:  # the database keeps place scans for verification: keep these too
+        keeping = kept.voxel_size is not None  # the database keeps place scans for verification: keep these too
+        if keeping:
+            for _, _, _, entry in batch:
+                kept.path(entry.session, entry.frame)  # a session that cannot name a folder: 422, nothing stored
+        ids = database.add(places)
+        if keeping:
             for (_, _, _, entry), scan in zip(batch, scans, strict=True):
                 kept.save(entry.session, entry.frame, scan.xyz, kept.voxel_size)
     return PlacesAdded(ids=ids, timings_ms=watch.ms)
