@@ -11,11 +11,12 @@ the query's world pose it gives is within 2 m and 5 deg of the truth, the produc
 (`Tolerance`). Each world's registrations are cached in OUT/WORLD/registrations.npz.
 
 Prints the fitted coefficients (to paste into verify.py), then on the check worlds: a reliability table of the
-registrations (confidence bins, count, share right); per world, the answer a query gets by default (the first
-of the top places that the uncalibrated rule verifies), the share of queries whose answer is right, the share
-with a confidence of at least 0.9 and the share of those right; and what a database calibration
-(`lidarplace calibrate`'s model and 99%-precision threshold, fitted on the even frames and judged on the odd
-ones at 2 m / 5 deg) gives when its candidates are labelled right at 1 m or at 2 m.
+registrations (confidence bins, count, share right); per world and verification rule (the fitness/peak rule
+alone, with the model's probability >= DEFAULT_MIN_PROBABILITY too as `verify` does, or a probability >= 0.9
+alone), the answer a query gets (the first of its top places that the rule verifies): the shares of queries
+whose answer is right, wrong and has a confidence of at least 0.9, and the share of those right; and what a
+database calibration (`lidarplace calibrate`'s model and 99%-precision threshold, fitted on the even frames and
+judged on the odd ones at 2 m / 5 deg) gives when its candidates are labelled right at 1 m or at 2 m.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/registration_confidence.py --out var/bench/confidence \
         [--frames 120] [--verify-top 3] [--threads 1]
@@ -170,8 +171,8 @@ def main() -> None:
     print("\n".join(reliability_lines(np.concatenate([probability[w] for w in CHECK]),
                                       np.concatenate([right(s) for s in checking]))))
     print("each query's answer (shares of the queries: right, wrong, confidence >= 0.9, and of those the share "
-          "right), verified by the fitness/peak rule alone and with the default model's probability >= "
-          f"{DEFAULT_MIN_PROBABILITY} too (the default)")
+          "right), verified by the fitness/peak rule alone, with the default model's probability >= "
+          f"{DEFAULT_MIN_PROBABILITY} too (the default), and by a probability >= {CONFIDENT} alone")
     calibration = Calibration()
     for world in WORLDS:
         samples, p = found[world], probability[world]
@@ -180,7 +181,8 @@ def main() -> None:
         both = np.array([calibration.verifies(uncalibrated_confidence(f, k), q)
                          for f, k, q in zip(samples["fitness"], samples["peak"], p, strict=True)])
         print(f"  {'-'.join(map(str, world)):<22} {'check' if world in CHECK else 'fit':<5} "
-              + "   ".join("{:.3f} {:.3f} {:.3f} {:.3f}".format(*answers(samples, p, rule)) for rule in (alone, both)))
+              + "   ".join("{:.3f} {:.3f} {:.3f} {:.3f}".format(*answers(samples, p, rule))
+                         for rule in (alone, both, p >= CONFIDENT)))
     print("a database calibration on the check worlds (fitted on even frames, judged on odd ones at 2 m / 5 deg), "
           "labelled at 1 m, then 2 m: precision, recall (accepted)")
     for world in CHECK:

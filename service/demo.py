@@ -1,7 +1,9 @@
 """The embedded demo: on a data directory that never held a database, a `demo` database from a small
 simulated urban session, so that a first query works, with a verified pose (the place scans are kept) and a
 map-free pose (the bundled scene-coordinate model `models/weights/pose-demo`, trained on this very session with
-the command in docs/pose.md, since training it at first start would take minutes).
+the command in docs/pose.md, since training it at first start would take minutes); the answer's best pose
+(`pose_estimates.best`) is then the verified one, with the default registration confidence model's probability
+that it is within 2 m and 5 deg.
 Session 00 is stored; session 01 drives through the same streets and its scans make good queries
 (DATA/sequences/demo/01/velodyne/*.bin)."""
 

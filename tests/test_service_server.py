@@ -59,7 +59,8 @@ def test_documented_examples_query_the_demo(tmp_path):
                                      cwd=tmp_path, capture_output=True, text=True, timeout=60)
             assert printed.returncode == 0, printed.stderr
             lines = printed.stdout.splitlines()
-            assert len(lines) == 5 and lines[0].startswith("1. session 00 frame")
+            assert len(lines) == 6 and lines[0].startswith("1. session 00 frame")
+            assert lines[5].startswith("best pose: verified, confidence 0.9")
 
         cli = subprocess.run([Path(sys.executable).parent / "lidarplace", "query", "--url", server.url, "--db", "demo",
                               "var/sequences/demo/01/velodyne/000005.bin", "--top-n", "2"],
