@@ -124,7 +124,9 @@ def test_evaluate_with_defaults_scores_what_a_database_built_with_defaults_answe
     with PlaceDatabase.open(tmp_path / "db") as database:
         assert database.reranks and database.manifest["encoder"]["name"] == "bspr"
         localiser = Localiser(database, database_encoder(database))
-        answered = {frame: localiser.locate(query.read(frame).points, top_n=1).matches[0].place.frame
+        # the retrieval the protocol scores: the database keeps place scans, so a default query would also be
+        # registered and ranked by its verified pose (verify_top=0: by descriptor, as an evaluation ranks)
+        answered = {frame: localiser.locate(query.read(frame).points, top_n=1, verify_top=0).matches[0].place.frame
                     for frame in scored}
     # the two laps pass the same poses, so frames k and k + 24 tie: compare the places' positions
     positions = open_sequence(sessions / "morning").poses[:, :2, 3]
