@@ -68,6 +68,9 @@ class LocaliseConfig(Config):
     apr_search_radius: float = Field(10.0, gt=0, description="Metres around the map-free position searched when no "
                                                              "retrieved place verifies.")
     apr_seeded: int = Field(2, ge=0, description="Places near the map-free pose registered then.")
+    apr_hypotheses: int = Field(3, ge=1, description=(
+        "Map-free hypotheses (the pose model's best few distinct poses, e.g. the road's other lane turned around) "
+        "whose nearby places are registered then, in turn: apr_seeded near the first, one near each other."))
     pose_neighbourhood: float = Field(5.0, gt=0, description="Metres (2-D) around a verified pose whose places join "
                                                              "the answer.")
     pose_neighbours: int = Field(20, ge=0, description="Of those, the best-ranked that can.")
@@ -238,9 +241,9 @@ class Localiser:
                                       prior_yaws, until_verified=not self.config.register_all)
                 best = verification.best
                 if best is None and apr_pose is not None:
-                    near = self._near_apr(description, apr_pose, where, {m.id for m in matches[:verify_top]})
-                    seeded = verify(points, near, self.scans, self.calibration, self.registration,
-                                    [_relative_yaw(m, apr_pose) for m in near])
+                    seeds = self._hypotheses(points, place, apr_pose) if newest_T_scans is None else [apr_pose]
+                    seeded = self._verify_near(points, description, seeds, where,
+                                               {m.id for m in matches[:verify_top]})
                     verification = replace(verification, candidates=verification.candidates + seeded.candidates,
                                            seeded=len(seeded.candidates))
                     best, source = seeded.best, "verified_near_apr"
@@ -289,12 +292,36 @@ class Localiser:
         return self._search(description, count, around)
 
     def _near_apr(self, description: Description, apr_pose: np.ndarray, where: PlaceFilter | None,
-                  registered: set[int]) -> list[Match]:
-        """The best-ranked places within `apr_search_radius` of the map-free position not registered yet."""
-        seeded = self.config.apr_seeded
-        found = self._places_near(description, apr_pose, self.config.apr_search_radius, seeded + len(registered),
+                  registered: set[int], count: int | None = None) -> list[Match]:
+        """The `count` (default `apr_seeded`) best-ranked places within `apr_search_radius` of a map-free position
+        not registered yet."""
+        count = self.config.apr_seeded if count is None else count
+        found = self._places_near(description, apr_pose, self.config.apr_search_radius, count + len(registered),
                                   where)
-        return [match for match in found if match.id not in registered][:seeded]
+        return [match for match in found if match.id not in registered][:count]
+
+    def _hypotheses(self, points: np.ndarray, place: np.ndarray | None, apr_pose: np.ndarray) -> list[np.ndarray]:
+        """The map-free pose, then the pose model's next distinct hypotheses where it has them (`apr_hypotheses`)."""
+        wanted = self.config.apr_hypotheses
+        if wanted < 2 or not hasattr(self.pose_model, "predict_hypotheses"):
+            return [apr_pose]
+        return [apr_pose] + [pose for pose, _ in self.pose_model.predict_hypotheses(points, place, wanted)[1:]]
+
+    def _verify_near(self, points: np.ndarray, description: Description, seeds: list[np.ndarray],
+                     where: PlaceFilter | None, registered: set[int]) -> Verification:
+        """Places near each map-free hypothesis in turn registered from it (`apr_seeded` near the first, one near
+        each other), until one verifies."""
+        candidates = []
+        for index, seed in enumerate(seeds):
+            near = self._near_apr(description, seed, where, registered, None if index == 0 else 1)
+            registered = registered | {match.id for match in near}
+            found = verify(points, near, self.scans, self.calibration, self.registration,
+                           [_relative_yaw(match, seed) for match in near],
+                           until_verified=not self.config.register_all)
+            candidates += found.candidates
+            if found.best is not None:
+                break
+        return Verification(candidates, self.calibration.calibrated)
 
 
 def nearest_first(matches: list[Match], world_T_query: np.ndarray) -> list[Match]:

@@ -195,6 +195,38 @@ def test_places_near_the_apr_pose_are_the_ones_within_its_radius(world):
         assert localiser._near_apr(description, far, None, set()) == []
 
 
+
+def test_a_later_map_free_hypothesis_is_verified_where_the_first_finds_no_place(world):
+    from lidarplace.index.database import PlaceDatabase
+    from lidarplace.localisation.locate import Localiser
+
+    root, _ = world
+    query = open_sequence(root / "sim" / "01")
+    points, truth = query.read(10).points, query.poses[10]
+    far = truth.copy()
+    far[0, 3] += 1000.0  # a hypothesis with no place near it
+
+    class TwoHypotheses:  # a pose model whose best hypothesis is wrong and whose second is right
+        method, calibrated, place_hash = "scene-coordinates", True, None
+
+        def predict(self, points, place=None):
+            return far, 0.9
+
+        def predict_hypotheses(self, points, place=None, keep=3):
+            return [(far, 0.9), (truth, 0.4)][:keep]
+
+    with PlaceDatabase.open(root / "db") as database:
+        localiser = Localiser(database, database_encoder(database), TwoHypotheses())
+        description = localiser.describe(points)
+        seeds = localiser._hypotheses(points, None, far)
+        assert [seed[0, 3] for seed in seeds] == [far[0, 3], truth[0, 3]]
+        found = localiser._verify_near(points, description, seeds, None, set())
+    assert found.best is not None and len(found.candidates) >= 1
+    assert all(np.linalg.norm(c.match.place.pose[:2, 3] - truth[:2, 3]) <= localiser.config.apr_search_radius
+               for c in found.candidates)
+    position, _ = pose_errors(found.best.world_T_query[None], truth[None])
+    assert position[0] < 1.0
+
 def test_places_are_ranked_nearest_the_verified_pose(world):
     from lidarplace.index.database import PlaceDatabase
 
