@@ -147,7 +147,31 @@ def test_a_database_created_by_the_service_keeps_copies_of_its_places_unless_tol
         refused = service.post("/v1/databases/kept/places", params={"session": ".hidden", "frame": 0}, **body)
         assert refused.status_code == 422 and "cannot name a folder" in refused.text
         assert service.get("/v1/databases/kept").json()["places"] == 1  # nothing stored
+        copy = (data / "databases" / "kept" / FOLDER / "s" / "000003.npz").read_bytes()
+        other = {"content": street_scan(2).tobytes(), "headers": {"content-type": "application/x-kitti-bin"}}
+        again = service.post("/v1/databases/kept/places", params={"session": "s", "frame": 3}, **other)
+        assert again.status_code == 422 and "stored already" in again.text  # refused, and its copy kept
+        assert (data / "databases" / "kept" / FOLDER / "s" / "000003.npz").read_bytes() == copy
 
+
+
+def test_an_added_place_has_its_copy_before_it_is_committed(tmp_path, monkeypatch):
+    data = tmp_path / "var"
+    key = create_api_key(data, "tests")
+    committed = []
+    original = PlaceDatabase.add
+
+    def add(database, places):  # what a crash right after the commit would leave
+        committed.extend(PlaceScans(database.path).has(p.session, p.frame) for p in places)
+        return original(database, places)
+
+    monkeypatch.setattr(PlaceDatabase, "add", add)
+    body = {"content": street_scan(1).tobytes(), "headers": {"content-type": "application/x-kitti-bin"}}
+    with TestClient(create_app(Settings(data=data, demo=False)), headers={"x-api-key": key}) as service:
+        assert service.post("/v1/databases", json={"name": "kept"}).status_code == 201
+        added = service.post("/v1/databases/kept/places", params={"session": "s", "frame": 3}, **body)
+        assert added.status_code == 201, added.text
+    assert committed == [True]
 
 def test_databases_built_with_the_defaults_answer_with_a_verified_pose_through_serve(tmp_path):
     """The three ways of building: `lidarplace build`, a build job, POST /v1/databases and its places, each with

@@ -85,15 +85,23 @@ def _store(request, name, batch, poses) -> PlacesAdded:
               for (_, _, source, entry), pose, description in zip(batch, poses, descriptions, strict=True)]
     with watch.step("store"), databases.writer(name) as database:
         kept = PlaceScans(database.path)
-        keeping = kept.voxel_size is not None  # the database keeps place scans for verification: keep these too
-        if keeping:
-            for _, _, _, entry in batch:
-                kept.path(entry.session, entry.frame)  # a session that cannot name a folder: 422, nothing stored
+        if kept.voxel_size is not None:  # the database keeps place scans for verification: keep these too
+            _keep_new_copies(database, kept, batch, scans)
         ids = database.add(places)
-        if keeping:
-            for (_, _, _, entry), scan in zip(batch, scans, strict=True):
-                kept.save(entry.session, entry.frame, scan.xyz, kept.voxel_size)
     return PlacesAdded(ids=ids, timings_ms=watch.ms)
+
+
+def _keep_new_copies(database, kept: PlaceScans, batch, scans) -> None:
+    """The copies of the batch's places that the database does not hold yet, written before the places are
+    committed (under the writer's lock), so that a place stored always has its copy; a copy left by an add that
+    failed afterwards belongs to no place and is written again when that place is added. A place held already (an
+    add the database refuses) keeps its copy."""
+    for _, _, _, entry in batch:
+        kept.path(entry.session, entry.frame)  # a session that cannot name a folder: 422, nothing stored
+    held = {session: database.frames(session) for session in {entry.session for _, _, _, entry in batch}}
+    for (_, _, _, entry), scan in zip(batch, scans, strict=True):
+        if entry.frame not in held[entry.session]:
+            kept.save(entry.session, entry.frame, scan.xyz, kept.voxel_size)
 
 
 def _place(request: Request, name: str, place_id: int):
