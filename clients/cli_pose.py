@@ -58,7 +58,8 @@ def place_scans(
     session: str = typer.Option(None, help="Session name of the places (default: the sequence folder's name)."),
     voxel: float = typer.Option(None, help="Voxel size (m) of the stored copies (default 0.25)."),
 ) -> None:
-    """Keep a downsampled copy of each place's scan beside the database, for registration."""
+    """Keep a downsampled copy of each place's scan beside the database, for registration (`build` keeps them unless
+    given --no-place-scans; this adds those it lacks)."""
     from lidarplace.localisation.place_scans import DEFAULT_VOXEL, keep_place_scans
 
     voxel = DEFAULT_VOXEL if voxel is None else voxel

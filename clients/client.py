@@ -162,8 +162,8 @@ class _Endpoints:
               verify_top: int | None = None, earlier: list[ScanInput] = (),
               odometry: np.ndarray | None = None, times: list[float] | None = None,
               pose_method: str | None = None) -> QueryResult:
-        """Top-N places; `verify_top` places registered for a pose (default: 1 where the database keeps place
-        scans, else 0). `earlier`: scans of the same drive before this one (oldest first) for a pose model with a
+        """Top-N places; `verify_top` places registered for a pose, until one verifies (default: 3 where the
+        database keeps place scans, else 0). `earlier`: scans of the same drive before this one (oldest first) for a pose model with a
         window, with `odometry`, the (K, 4, 4) poses of them and this scan last, in any one frame, and optionally
         their `times` (s, same order). `pose_method` ("apr-bica" or "scene-coordinates"): refused where the
         database's pose model is of another kind."""
