@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test lint venv system-deps clean
+.PHONY: serve test test-cluster lint venv system-deps clean
 
 venv: $(STAMP)
 
@@ -32,7 +32,11 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --ignore=tests/test_local_cluster.py
+
+# the one-machine scale-out deployment (docker/local-cluster.sh) and its faults, about 3 minutes (docs/scale.md)
+test-cluster: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_local_cluster.py
 
 serve: $(STAMP)
 	$(BIN)/lidarplace serve --host $(HOST) --port $(PORT)

@@ -58,7 +58,8 @@ wait_port() {
     done
 }
 
-# `wait_ray_cpus N`: until the Ray cluster has N CPUs (its nodes registered)
+# `wait_ray_cpus N`: until the Ray cluster's live nodes have N CPUs (a node started has registered, one killed
+# has been noticed)
 wait_ray_cpus() {
     "$venv/bin/python" - "$ray_port" "$1" <<'EOF'
 import sys, time
@@ -67,10 +68,11 @@ client, wanted, deadline = GcsClient(address=f"127.0.0.1:{sys.argv[1]}"), float(
 while True:
     alive = [node for node in client.get_all_node_info(timeout=10).values() if node.state == 0]
     cpus = sum(node.resources_total.get("CPU", 0) for node in alive)
-    if cpus >= wanted:
+    if cpus == wanted:
         break
     if time.time() > deadline:
-        sys.exit(f"the Ray cluster at 127.0.0.1:{sys.argv[1]} has {cpus:g} CPUs after 60 s; expected {wanted:g}")
+        sys.exit(f"the Ray cluster at 127.0.0.1:{sys.argv[1]} has {cpus:g} CPUs on live nodes after 60 s; "
+                 f"expected {wanted:g}")
     time.sleep(0.5)
 EOF
 }
@@ -153,7 +155,7 @@ stop() {
 case $command in
     start) start ;;
     stop) stop ;;
-    start-node) start_node && wait_ray_cpus 2 ;;
+    start-node) wait_ray_cpus 1 && start_node && wait_ray_cpus 2 ;;
     start-milvus) start_milvus ;;
     *) echo "unknown command $command; expected start, stop, start-node or start-milvus" >&2; exit 2 ;;
 esac

@@ -65,7 +65,9 @@ class RayEncoding:
                     raise ClusterError(f"cannot join the Ray cluster at {address!r}: {error}; expected 'local', "
                                        "'auto' or the HOST:PORT of a running head (ray start --head)") from None
         count = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        worker = ray.remote(num_cpus=1, max_restarts=MAX_RETRIES, max_task_retries=MAX_RETRIES)(_Worker)
+        # a batch is sent again for as long as its worker can be restarted: a worker on a node that died is
+        # unreachable until the cluster notices, and bounded task retries would be spent meanwhile
+        worker = ray.remote(num_cpus=1, max_restarts=MAX_RETRIES, max_task_retries=-1)(_Worker)
         self._encoder = ray.put(encoder)  # held for as long as the workers: a restarted one is made from it
         self._workers = [worker.remote(self._encoder, str(Path(sequence_path).resolve())) for _ in range(count)]
 

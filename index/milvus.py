@@ -29,6 +29,7 @@ from lidarplace.index.store import PlaceFilter
 GENERATION_PROPERTY = "lidarplace.generation"
 MAX_SESSION = 256  # characters of a session name (the service's limit)
 UPSERT_BATCH = 1000
+NOT_LOADED = 101  # Milvus's error code for a search of a collection that is not loaded
 
 
 class MilvusError(DatabaseError):
@@ -78,7 +79,7 @@ class MilvusVectors:
         self._errors = (MilvusException, ConnectionError)
         self.uri, self.collection, self.dim, self.writable = uri, collection, dim, writable
         try:
-            self._client = MilvusClient(uri)
+            self._client = MilvusClient(uri, dedicated=True)  # as in `create`
             present = self._client.has_collection(collection)
         except self._errors as error:
             raise MilvusError(f"cannot reach Milvus at {uri!r}: {error}") from None
@@ -92,8 +93,9 @@ class MilvusVectors:
         from pymilvus import DataType, MilvusClient
         from pymilvus.exceptions import MilvusException
 
-        try:
-            client = MilvusClient(uri)
+        client = None
+        try:  # a connection of its own: one that pymilvus shares may be stale after the server restarted
+            client = MilvusClient(uri, dedicated=True)
             schema = client.create_schema(auto_id=False)
             schema.add_field("id", DataType.INT64, is_primary=True)
             schema.add_field("vector", DataType.FLOAT_VECTOR, dim=dim)
@@ -106,6 +108,9 @@ class MilvusVectors:
             client.alter_collection_properties(collection, properties={GENERATION_PROPERTY: "0"})
         except (MilvusException, ConnectionError) as error:
             raise MilvusError(f"cannot create collection {collection!r} at Milvus {uri!r}: {error}") from None
+        finally:
+            if client is not None:
+                client.close()
         return cls(uri, collection, dim, writable=True)
 
     def drop(self) -> None:
@@ -136,9 +141,18 @@ class MilvusVectors:
 
     def search(self, queries: np.ndarray, k: int, where: PlaceFilter | None) -> tuple[np.ndarray, np.ndarray]:
         """Top-k inner products and ids (-1 where fewer pass the filter) of each query row."""
-        hits = self._call(self._client.search, self.collection, data=np.asarray(queries, np.float32).tolist(),
-                          limit=k, filter=expression(where), output_fields=[],
-                          search_params={"metric_type": "IP"})
+        def search():
+            return self._client.search(self.collection, data=np.asarray(queries, np.float32).tolist(), limit=k,
+                                       filter=expression(where), output_fields=[], search_params={"metric_type": "IP"})
+
+        try:
+            hits = search()
+        except self._errors as error:
+            if getattr(error, "code", None) != NOT_LOADED:
+                raise MilvusError(f"Milvus at {self.uri!r}, collection {self.collection!r}: {error}") from None
+            # a server restarted since this reader loaded the collection holds it released: load it again
+            self._call(self._client.load_collection, self.collection)
+            hits = self._call(search)
         scores = np.zeros((len(queries), k), np.float32)
         ids = np.full((len(queries), k), -1, np.int64)
         for row, found in enumerate(hits):
