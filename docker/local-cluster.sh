@@ -4,7 +4,8 @@
 #
 #   docker/local-cluster.sh start DIR       start everything; DIR holds state, logs, PIDs and the API key
 #   docker/local-cluster.sh stop DIR        end exactly what `start` started (by its process groups)
-#   docker/local-cluster.sh start-node DIR  start the second Ray node again (after it was killed)
+#   docker/local-cluster.sh stop-node DIR   stop the second Ray node (until the cluster has noticed)
+#   docker/local-cluster.sh start-node DIR  start the second Ray node again (after it was stopped or killed)
 #   docker/local-cluster.sh start-milvus DIR  start the milvus-lite server again (after it was killed)
 #
 # Ports (environment): RAY_PORT 6390, MILVUS_PORT 19531, PORT_A 8001, PORT_B 8002. VENV: the virtual
@@ -17,7 +18,7 @@ set -euo pipefail
 command=${1:-}
 dir=${2:-}
 if [[ -z $command || -z $dir ]]; then
-    echo "usage: $0 start|stop|start-node|start-milvus DIR" >&2
+    echo "usage: $0 start|stop|stop-node|start-node|start-milvus DIR" >&2
     exit 2
 fi
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -155,7 +156,8 @@ stop() {
 case $command in
     start) start ;;
     stop) stop ;;
+    stop-node) stop_one ray-node && wait_ray_cpus 1 ;;
     start-node) wait_ray_cpus 1 && start_node && wait_ray_cpus 2 ;;
     start-milvus) start_milvus ;;
-    *) echo "unknown command $command; expected start, stop, start-node or start-milvus" >&2; exit 2 ;;
+    *) echo "unknown command $command; expected start, stop, stop-node, start-node or start-milvus" >&2; exit 2 ;;
 esac
