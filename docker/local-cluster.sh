@@ -41,6 +41,7 @@ export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0
 run() {
     local name=$1
     shift
+    rm -f "$pids/$name"  # one left by a run that was killed names a group that is gone
     setsid bash -c 'echo $$ > "$0"; exec "$@"' "$pids/$name" "$@" >>"$logs/$name.log" 2>&1 &
     for _ in $(seq 50); do [[ -s $pids/$name ]] && return 0; sleep 0.1; done
     echo "$name did not start (log: $logs/$name.log)" >&2

@@ -30,6 +30,10 @@ GENERATION_PROPERTY = "lidarplace.generation"
 MAX_SESSION = 256  # characters of a session name (the service's limit)
 UPSERT_BATCH = 1000
 NOT_LOADED = 101  # Milvus's error code for a search of a collection that is not loaded
+# gRPC shares a subchannel, and its reconnection backoff (up to 2 minutes), among the channels of a process to
+# one address: after a server restarts, new clients and old would fail for as long; each client gets its own,
+# retried at most 2 s apart
+GRPC_OPTIONS = {"grpc.use_local_subchannel_pool": 1, "grpc.max_reconnect_backoff_ms": 2000}
 
 
 class MilvusError(DatabaseError):
@@ -79,7 +83,7 @@ class MilvusVectors:
         self._errors = (MilvusException, ConnectionError)
         self.uri, self.collection, self.dim, self.writable = uri, collection, dim, writable
         try:
-            self._client = MilvusClient(uri, dedicated=True)  # as in `create`
+            self._client = MilvusClient(uri, dedicated=True, grpc_options=GRPC_OPTIONS)  # as in `create`
             present = self._client.has_collection(collection)
         except self._errors as error:
             raise MilvusError(f"cannot reach Milvus at {uri!r}: {error}") from None
@@ -94,8 +98,8 @@ class MilvusVectors:
         from pymilvus.exceptions import MilvusException
 
         client = None
-        try:  # a connection of its own: one that pymilvus shares may be stale after the server restarted
-            client = MilvusClient(uri, dedicated=True)
+        try:  # a connection of its own (pymilvus shares one among the clients of a URI otherwise)
+            client = MilvusClient(uri, dedicated=True, grpc_options=GRPC_OPTIONS)
             schema = client.create_schema(auto_id=False)
             schema.add_field("id", DataType.INT64, is_primary=True)
             schema.add_field("vector", DataType.FLOAT_VECTOR, dim=dim)

@@ -100,7 +100,8 @@ def deployment(tmp_path_factory):
         yield deployment
     finally:
         deployment.script("stop", timeout=120)
-    left = subprocess.run(["pgrep", "-f", str(folder)], capture_output=True, text=True).stdout.split()
+    left = [pid for marker in (str(folder), f"/tmp/lidarplace-ray-{deployment.env['RAY_PORT']}")
+            for pid in subprocess.run(["pgrep", "-f", marker], capture_output=True, text=True).stdout.split()]
     assert not left, f"processes left after stop: {left}"
 
 
