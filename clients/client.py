@@ -163,10 +163,10 @@ class _Endpoints:
               odometry: np.ndarray | None = None, times: list[float] | None = None,
               pose_method: str | None = None) -> QueryResult:
         """Top-N places; `verify_top` places registered for a pose, until one verifies (default: 3 where the
-        database keeps place scans, else 0). `earlier`: scans of the same drive before this one (oldest first) for a pose model with a
-        window, with `odometry`, the (K, 4, 4) poses of them and this scan last, in any one frame, and optionally
-        their `times` (s, same order). `pose_method` ("apr-bica" or "scene-coordinates"): refused where the
-        database's pose model is of another kind."""
+        database keeps place scans, else 0). `earlier`: scans of the same drive before this one (oldest first)
+        for a pose model with a window, with `odometry`, the (K, 4, 4) poses of them and this scan last, in any
+        one frame, and optionally their `times` (s, same order). `pose_method` ("apr-bica" or
+        "scene-coordinates"): refused where the database's pose model is of another kind."""
         time_from, time_to = time_range or (None, None)
         near_x, near_y = near or (None, None)
         params = _present({"top_n": top_n, "session": sessions, "time_from": time_from, "time_to": time_to,
