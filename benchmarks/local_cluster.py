@@ -71,7 +71,10 @@ def build(client: httpx.Client, deployment: Deployment, name: str, index: str, s
     created.raise_for_status()
     job = client.post(f"{deployment.a}/v1/jobs", headers=deployment.key, json={
         "kind": "build", "params": {"sequence": str(sequence), "database": name, "batch_size": batch_size,
-                                    "place_scans": False}}).json()
+                                    "place_scans": False}})
+    if job.is_error:
+        raise SystemExit(f"build job refused: {job.status_code} {job.text}")
+    job = job.json()
     deadline = time.monotonic() + 600
     while job["state"] in ("queued", "running"):
         if time.monotonic() > deadline:
@@ -125,6 +128,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--work", type=Path, default=Path("var/benchmarks/local-cluster"))
     args = parser.parse_args()
+    args.work = args.work.resolve()  # the replicas take the job's sequence path as given
     shutil.rmtree(args.work, ignore_errors=True)
     sequences = args.work / "sequences" / "bench"
     subprocess.run([str(BIN / "lidarplace"), "simulate", "--world", "urban", "--seed", "7", "--sessions", "1",
@@ -133,7 +137,7 @@ def main() -> None:
     scans = open_sequence(sequences / "00")
     bodies = [np.ascontiguousarray(scans.read(frame).points, np.float32).tobytes()
               for frame in range(0, args.frames, max(1, args.frames // 50))]
-    deployment = Deployment(args.work.resolve())
+    deployment = Deployment(args.work)
     client = httpx.Client(timeout=60)
     try:
         deployment.script("start")
