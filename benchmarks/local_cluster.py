@@ -15,9 +15,7 @@ median latency. Last, each replica's resident memory now and at its peak (VmRSS,
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -28,42 +26,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from lidarplace.clients.local_cluster import LocalCluster
 from lidarplace.scans.sequence import open_sequence
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "docker" / "local-cluster.sh"
 BIN = Path(sys.executable).parent
 
 
-def free_port() -> int:
-    while True:
-        with socket.socket() as probe:
-            probe.bind(("127.0.0.1", 0))
-            port = probe.getsockname()[1]
-        with socket.socket() as probe:
-            try:
-                probe.bind(("127.0.0.1", port + 1))  # Ray's client server takes the next one
-                return port
-            except OSError:
-                continue
-
-
-class Deployment:
-    def __init__(self, folder: Path):
-        self.folder = folder
-        self.env = {**os.environ, "VENV": str(BIN.parent), "RAY_PORT": str(free_port()),
-                    "MILVUS_PORT": str(free_port()), "PORT_A": str(free_port()), "PORT_B": str(free_port())}
-        self.a, self.b = (f"http://127.0.0.1:{self.env[name]}" for name in ("PORT_A", "PORT_B"))
-
-    def script(self, command: str) -> None:
-        subprocess.run([str(SCRIPT), command, str(self.folder)], env=self.env, check=True, timeout=300)
-
-    @property
-    def key(self) -> dict:
-        return {"X-API-Key": (self.folder / "api_key").read_text().strip()}
-
-
-def build(client: httpx.Client, deployment: Deployment, name: str, index: str, sequence: Path,
+def build(client: httpx.Client, deployment: LocalCluster, name: str, index: str, sequence: Path,
           batch_size: int) -> float:
     """Scans a second of a build job through replica A into a new database `name`."""
     created = client.post(f"{deployment.a}/v1/databases", headers=deployment.key,
@@ -114,8 +83,8 @@ def load(urls: list[str], database: str, bodies: list[bytes], clients: int, seco
     return len(latencies) / (time.monotonic() - began), 1e3 * statistics.median(latencies)
 
 
-def memory_mb(deployment: Deployment, replica: str) -> tuple[float, float]:
-    status = Path(f"/proc/{(deployment.folder / 'pids' / replica).read_text().strip()}/status").read_text()
+def memory_mb(deployment: LocalCluster, replica: str) -> tuple[float, float]:
+    status = Path(f"/proc/{deployment.pid(replica)}/status").read_text()
     fields = dict(line.split(":", 1) for line in status.splitlines())
     return tuple(int(fields[name].split()[0]) / 1024 for name in ("VmRSS", "VmHWM"))
 
@@ -137,7 +106,7 @@ def main() -> None:
     scans = open_sequence(sequences / "00")
     bodies = [np.ascontiguousarray(scans.read(frame).points, np.float32).tobytes()
               for frame in range(0, args.frames, max(1, args.frames // 50))]
-    deployment = Deployment(args.work)
+    deployment = LocalCluster(args.work)
     client = httpx.Client(timeout=60)
     try:
         deployment.script("start")

@@ -4,10 +4,7 @@ two service replicas sharing a Ray cluster of two nodes and a milvus-lite server
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,58 +15,19 @@ import httpx
 import numpy as np
 import pytest
 
+from lidarplace.clients.local_cluster import LocalCluster
 from lidarplace.scans.sequence import open_sequence
 
 pytest.importorskip("ray")
 pytest.importorskip("milvus_lite")
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "docker" / "local-cluster.sh"
 VENV = Path(sys.executable).parent.parent
 LONG_FRAMES = 200  # the sequence of the build whose Ray node is killed
 ADD_WINDOW_S = 5.0  # docs/scale.md: a place added through one replica is found through the other within this
 
 
-def free_port(pair: bool = False) -> int:
-    """A port free on 127.0.0.1 (with `pair`, the next one too: Ray's client server takes it)."""
-    while True:
-        with socket.socket() as probe:
-            probe.bind(("127.0.0.1", 0))
-            port = probe.getsockname()[1]
-        if not pair:
-            return port
-        with socket.socket() as probe:
-            try:
-                probe.bind(("127.0.0.1", port + 1))
-                return port
-            except OSError:
-                continue
-
-
-class Deployment:
-    def __init__(self, folder: Path):
-        self.folder = folder
-        self.env = {**os.environ, "VENV": str(VENV), "RAY_PORT": str(free_port(pair=True)),
-                    "MILVUS_PORT": str(free_port()), "PORT_A": str(free_port()), "PORT_B": str(free_port())}
-        self.a = f"http://127.0.0.1:{self.env['PORT_A']}"
-        self.b = f"http://127.0.0.1:{self.env['PORT_B']}"
-
-    def script(self, command: str, timeout: float = 240) -> None:
-        done = subprocess.run([str(SCRIPT), command, str(self.folder)], env=self.env, capture_output=True, text=True,
-                              timeout=timeout)
-        assert done.returncode == 0, f"local-cluster.sh {command}: {done.stderr[-3000:]}\n{self.logs()}"
-
-    def logs(self) -> str:
-        return "\n".join(f"--- {log.name}\n{log.read_text(errors='replace')[-1500:]}"
-                         for log in sorted((self.folder / "logs").glob("*.log")))
-
-    def kill(self, name: str) -> None:
-        """SIGKILL to the whole process group of component `name`."""
-        os.killpg(int((self.folder / "pids" / name).read_text()), signal.SIGKILL)
-
-    @property
-    def key(self) -> dict:
-        return {"X-API-Key": (self.folder / "api_key").read_text().strip()}
+class Deployment(LocalCluster):
+    """The deployment with the test's own sequences and requests."""
 
     @property
     def sequences(self) -> Path:
