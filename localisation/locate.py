@@ -224,12 +224,16 @@ class Localiser:
             description = self.describe(points)
         with watch.step("search"):
             matches = self._search(description, top_n, where)
-        apr_pose, apr_confidence, prior_yaws = None, None, None
+        apr_pose, apr_confidence, prior_yaws, later_hypotheses = None, None, None, []
         if self.pose_model is not None:
             with watch.step("apr"):
                 place = description.vector if self._shares_place else None
                 if newest_T_scans is not None:
                     apr_pose, apr_confidence = self.pose_model.predict_window([*earlier, points], newest_T_scans, place)
+                elif hasattr(self.pose_model, "predict_hypotheses"):  # the first is predict's; the others for below
+                    (apr_pose, apr_confidence), *others = self.pose_model.predict_hypotheses(
+                        points, place, self.config.apr_hypotheses)
+                    later_hypotheses = [pose for pose, _ in others]
                 else:
                     apr_pose, apr_confidence = self.pose_model.predict(points, place)
             prior_yaws = [_relative_yaw(match, apr_pose) for match in matches[:verify_top]]
@@ -241,8 +245,7 @@ class Localiser:
                                       prior_yaws, until_verified=not self.config.register_all)
                 best = verification.best
                 if best is None and apr_pose is not None:
-                    seeds = self._hypotheses(points, place, apr_pose) if newest_T_scans is None else [apr_pose]
-                    seeded = self._verify_near(points, description, seeds, where,
+                    seeded = self._verify_near(points, description, [apr_pose, *later_hypotheses], where,
                                                {m.id for m in matches[:verify_top]})
                     verification = replace(verification, candidates=verification.candidates + seeded.candidates,
                                            seeded=len(seeded.candidates))
@@ -299,13 +302,6 @@ class Localiser:
         found = self._places_near(description, apr_pose, self.config.apr_search_radius, count + len(registered),
                                   where)
         return [match for match in found if match.id not in registered][:count]
-
-    def _hypotheses(self, points: np.ndarray, place: np.ndarray | None, apr_pose: np.ndarray) -> list[np.ndarray]:
-        """The map-free pose, then the pose model's next distinct hypotheses where it has them (`apr_hypotheses`)."""
-        wanted = self.config.apr_hypotheses
-        if wanted < 2 or not hasattr(self.pose_model, "predict_hypotheses"):
-            return [apr_pose]
-        return [apr_pose] + [pose for pose, _ in self.pose_model.predict_hypotheses(points, place, wanted)[1:]]
 
     def _verify_near(self, points: np.ndarray, description: Description, seeds: list[np.ndarray],
                      where: PlaceFilter | None, registered: set[int]) -> Verification:

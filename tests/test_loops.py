@@ -218,9 +218,8 @@ def test_a_later_map_free_hypothesis_is_verified_where_the_first_finds_no_place(
     with PlaceDatabase.open(root / "db") as database:
         localiser = Localiser(database, database_encoder(database), TwoHypotheses())
         description = localiser.describe(points)
-        seeds = localiser._hypotheses(points, None, far)
-        assert [seed[0, 3] for seed in seeds] == [far[0, 3], truth[0, 3]]
-        found = localiser._verify_near(points, description, seeds, None, set())
+        assert localiser.locate(points, verify_top=0).apr_pose[0, 3] == far[0, 3]  # the first hypothesis answers
+        found = localiser._verify_near(points, description, [far, truth], None, set())
     assert found.best is not None and len(found.candidates) >= 1
     assert all(np.linalg.norm(c.match.place.pose[:2, 3] - truth[:2, 3]) <= localiser.config.apr_search_radius
                for c in found.candidates)
