@@ -28,8 +28,11 @@ from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
 
 from lidarplace.evaluation.report import save_figure  # noqa: E402
 from lidarplace.files import write_atomic  # noqa: E402
+from lidarplace.localisation.calibrate import Tolerance  # noqa: E402
 from lidarplace.localisation.locate import Located  # noqa: E402
 from lidarplace.scans.poses import pose_errors  # noqa: E402
+
+RIGHT = Tolerance()  # the product's one "right": 2 m and 5 deg
 
 
 class PoseProtocol(BaseModel):
@@ -37,8 +40,10 @@ class PoseProtocol(BaseModel):
 
     name: str = "pose"
     positive_radius: float = Field(3.0, gt=0, description="metres (2-D): a top-1 place this close is right")
-    right_position_m: float = Field(2.0, gt=0, description="metres (3-D): a pose this close is right ...")
-    right_orientation_deg: float = Field(5.0, gt=0, description="... and turned at most this much")
+    right_position_m: float = Field(RIGHT.max_position_error, gt=0,
+                                    description="metres (3-D): a pose this close is right ...")
+    right_orientation_deg: float = Field(float(np.degrees(RIGHT.max_rotation_error)), gt=0,
+                                         description="... and turned at most this much")
     bins: int = Field(10, ge=1, description="equal confidence bins of the reliability table, over [0, 1]")
     confident: float = Field(0.9, ge=0, le=1, description="a confidence at least this counts as confident")
 
