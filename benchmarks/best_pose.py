@@ -3,7 +3,7 @@
 For each world (TYPE:SEED:SENSOR): `lidarplace simulate` 3 sessions of `--frames`, `build` session 00 (place
 scans kept by default), `train-pose --sequences 00 --validation 01 --db` (the default budget), then
 `evaluate-pose` on every frame of session 02. Session 02 drives the map's roads in its other lane and turned
-around (docs/synthetic.md); the table counts its frames by where they are against the nearest frame of 00, so
+around (docs/synthetic.md); the table counts its frames by the simulator's revisit kinds against session 00, so
 that the lanes beside the training drive are seen to be driven both ways. Steps already done (a world simulated,
 a database built, a model trained) are kept, so a rerun resumes.
 
@@ -20,9 +20,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from lidarplace.scans.sequence import open_sequence
+from lidarplace.scans.synthetic import KINDS, classify_revisits
 
 LIDARPLACE = str(Path(sys.executable).parent / "lidarplace")
 
@@ -33,19 +33,15 @@ def run(*arguments: str) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def lanes(map_poses: np.ndarray, query_poses: np.ndarray) -> dict:
-    """Frames of the query session by the nearest map frame (2-D): within 4 m on its lane (cross-track under 2 m)
-    or beside it, the same way or turned around (heading difference under 45 or over 135 deg)."""
-    distance, nearest = cKDTree(map_poses[:, :2, 3]).query(query_poses[:, :2, 3])
-    heading = np.arctan2(map_poses[nearest, 1, 0], map_poses[nearest, 0, 0])
-    turn = np.degrees(np.abs((np.arctan2(query_poses[:, 1, 0], query_poses[:, 0, 0]) - heading + np.pi)
-                             % (2 * np.pi) - np.pi))
-    offset = query_poses[:, :2, 3] - map_poses[nearest, :2, 3]
-    beside = np.abs(-np.sin(heading) * offset[:, 0] + np.cos(heading) * offset[:, 1]) >= 2.0
-    near = distance <= 4.0
-    return {"frames": len(query_poses), "off_map": int((~near).sum()),
-            "beside_same_way": int((near & beside & (turn < 45)).sum()),
-            "beside_turned": int((near & beside & (turn > 135)).sum())}
+def lanes(map_sequence, query_sequence) -> dict:
+    """The query session's frames by the simulator's revisit kinds against the map session alone
+    (`classify_revisits`): the lane beside driven the same way (lateral), turned around (opposite), none within
+    4 m (off the map)."""
+    labels = classify_revisits([map_sequence.poses, query_sequence.poses], [map_sequence.times, query_sequence.times],
+                               time_gap=np.inf)[1]
+    return {"frames": len(labels), "off_map": int((labels == 0).sum()),
+            "beside_same_way": int((labels == KINDS.index("lateral")).sum()),
+            "turned": int((labels == KINDS.index("opposite")).sum())}
 
 
 def world(spec: str, out: Path, frames: int) -> dict:
@@ -62,7 +58,7 @@ def world(spec: str, out: Path, frames: int) -> dict:
             "--db", str(db))
     report = run("evaluate-pose", "--db", str(db), "--sequence", str(sim / "02"), "--out", str(folder / "eval"))
     methods = json.loads(Path(report["report"]).read_text())["methods"]
-    return {"world": folder.name, **lanes(open_sequence(sim / "00").poses, open_sequence(sim / "02").poses),
+    return {"world": folder.name, **lanes(open_sequence(sim / "00"), open_sequence(sim / "02")),
             "methods": methods}
 
 
@@ -73,13 +69,13 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     args = parser.parse_args()
     rows = [world(spec, args.out, args.frames) for spec in args.worlds]
-    print("| world | frames (beside the map's lane: same way / turned) | best within 2 m, 5 deg | best from "
+    print("| world | frames (lateral / opposite revisits of 00) | best within 2 m, 5 deg | best from "
           "registration | confidence >= 0.9: frames, right | map-free within 2 m, 5 deg | map-free p90 |")
     print("|---|---|---|---|---|---|---|")
     for row in rows:
         best, apr, verified = row["methods"]["best"], row["methods"].get("apr"), row["methods"]["verified"]
         free = "-" if apr is None else f"{100 * apr['right']:.1f}% | {apr['all']['position_p90_m']:.2f} m"
-        print(f"| {row['world']} | {row['frames']} ({row['beside_same_way']} / {row['beside_turned']}; "
+        print(f"| {row['world']} | {row['frames']} ({row['beside_same_way']} / {row['turned']}; "
               f"{row['off_map']} off the map) | {100 * best['right']:.1f}% | {100 * verified['coverage']:.1f}% | "
               f"{100 * best['confident']['share']:.1f}%, {100 * best['confident']['right']:.1f}% | {free} |")
     print(json.dumps([{key: value for key, value in row.items() if key != "methods"} for row in rows]))
